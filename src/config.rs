@@ -1,0 +1,150 @@
+//! The configuration of one run, as `shared/bonus-semantics.md` defines it.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// The largest `dim` the engine accepts; transports may set a lower limit.
+pub const MAX_DIM: usize = 8192;
+
+/// How a raw bonus is drawn from the variance `b`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Upper confidence bound: the bonus is the deterministic width.
+    Ucb,
+    /// Thompson sampling: the width times a standard normal draw.
+    Ts,
+}
+
+/// Which covariance a row updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Scope {
+    /// One matrix for the whole run, shared by every env (Algorithm 2).
+    Run,
+    /// One matrix per env id, reset when that env's episode ends (E3B).
+    Episode,
+}
+
+/// Whether the width is `√b` (Litee) or `b` itself (E3B's elliptical bonus).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Form {
+    /// `β = √b`.
+    Sqrt,
+    /// `β = b`.
+    Quadratic,
+}
+
+/// How raw bonuses are scaled before `α` is applied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Normalize {
+    /// No scaling.
+    None,
+    /// Divide by the running standard deviation of raw bonuses.
+    Std,
+}
+
+macro_rules! named_enum {
+    ($ty:ident, $field:literal, $($variant:ident => $name:literal),+) => {
+        impl $ty {
+            /// The contract's name for this value.
+            pub fn as_str(self) -> &'static str {
+                match self { $($ty::$variant => $name),+ }
+            }
+        }
+
+        impl fmt::Display for $ty {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        impl FromStr for $ty {
+            type Err = Error;
+
+            fn from_str(s: &str) -> Result<Self> {
+                match s {
+                    $($name => Ok($ty::$variant),)+
+                    other => Err(Error::InvalidConfig {
+                        field: $field,
+                        reason: format!(
+                            "must be one of {}, got {other:?}",
+                            [$($name),+].join(", ")
+                        ),
+                    }),
+                }
+            }
+        }
+    };
+}
+
+named_enum!(Mode, "mode", Ucb => "ucb", Ts => "ts");
+named_enum!(Scope, "scope", Run => "run", Episode => "episode");
+named_enum!(Form, "form", Sqrt => "sqrt", Quadratic => "quadratic");
+named_enum!(Normalize, "normalize", None => "none", Std => "std");
+
+/// The configuration of one run. [`Config::new`] gives the contract's defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Embedding length `d`.
+    pub dim: usize,
+    /// Ridge `λ`: the covariance starts as `λ·I`.
+    pub ridge: f64,
+    /// Exploration coefficient `α`: the reward delta is `α·β̃`.
+    pub alpha: f64,
+    /// UCB or Thompson sampling.
+    pub mode: Mode,
+    /// One covariance per run or per env episode.
+    pub scope: Scope,
+    /// `√b` or `b`.
+    pub form: Form,
+    /// Running-σ normalisation of raw bonuses.
+    pub normalize: Normalize,
+    /// Seed of the Thompson-sampling streams.
+    pub seed: u64,
+}
+
+impl Config {
+    /// A config of embedding length `dim` with every other field at its default.
+    pub fn new(dim: usize) -> Self {
+        Config {
+            dim,
+            ridge: 1.0,
+            alpha: 0.1,
+            mode: Mode::Ucb,
+            scope: Scope::Run,
+            form: Form::Sqrt,
+            normalize: Normalize::None,
+            seed: 0,
+        }
+    }
+
+    /// Checks every field against the contract's ranges.
+    pub fn validate(&self) -> Result<()> {
+        if self.dim == 0 || self.dim > MAX_DIM {
+            return Err(Error::InvalidConfig {
+                field: "dim",
+                reason: format!("must be in 1..={MAX_DIM}, got {}", self.dim),
+            });
+        }
+        if !(self.ridge.is_finite() && self.ridge > 0.0) {
+            return Err(Error::InvalidConfig {
+                field: "ridge",
+                reason: format!("must be finite and > 0, got {}", self.ridge),
+            });
+        }
+        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+            return Err(Error::InvalidConfig {
+                field: "alpha",
+                reason: format!("must be finite and >= 0, got {}", self.alpha),
+            });
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,291 @@
+//! The pure bonus engine: math and state, no I/O.
+//!
+//! An [`Engine`] is one run of `shared/bonus-semantics.md`: its config, its
+//! design matrices (one, or one per env in `episode` scope), the running
+//! moments of raw bonuses and the seeded Thompson-sampling streams.
+
+mod covariance;
+mod kernels;
+mod moments;
+mod stream;
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+pub use covariance::{reanchor_interval, Covariance, BLOCK};
+pub use moments::RunningMoments;
+pub use stream::NormalStream;
+
+use crate::config::{Config, Form, Mode, Normalize, Scope};
+use crate::error::{Error, Result};
+
+/// Stream numbers of the run's two normal streams.
+const OBSERVE_STREAM: u64 = 0;
+const QUERY_STREAM: u64 = 1;
+
+/// Per-row results of one observe or query call.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bonuses {
+    /// `b = φᵀ A⁻¹ φ`.
+    pub variance: Vec<f64>,
+    /// The raw bonus `β`.
+    pub bonus: Vec<f64>,
+    /// `α·β̃`, what is added to the env reward.
+    pub reward: Vec<f64>,
+}
+
+/// A summary of the run, cheap to compute.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    /// Rows observed since the run began.
+    pub rows: u64,
+    /// Design matrices alive (1 in `run` scope; envs mid-episode otherwise).
+    pub matrices: usize,
+    /// Running standard deviation of raw bonuses.
+    pub bonus_std: f64,
+    /// Mean raw bonus of the last observed batch (0 before any).
+    pub last_mean_bonus: f64,
+    /// Largest raw bonus of the last observed batch (0 before any).
+    pub last_max_bonus: f64,
+    /// Mean reward delta of the last observed batch (0 before any).
+    pub last_mean_reward: f64,
+}
+
+/// The design matrices of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) enum Matrices {
+    /// `run` scope: one matrix.
+    Run(Covariance),
+    /// `episode` scope: one matrix per env mid-episode, created on first use.
+    Episode(BTreeMap<u64, Covariance>),
+}
+
+/// One run's whole state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Engine {
+    pub(crate) config: Config,
+    pub(crate) matrices: Matrices,
+    pub(crate) moments: RunningMoments,
+    pub(crate) observe_stream: NormalStream,
+    pub(crate) query_stream: NormalStream,
+    pub(crate) rows: u64,
+    pub(crate) last: [f64; 3],
+}
+
+impl Engine {
+    /// A fresh run; fails if the config is out of range.
+    pub fn new(config: Config) -> Result<Self> {
+        config.validate()?;
+        let matrices = match config.scope {
+            Scope::Run => Matrices::Run(Covariance::new(config.dim, config.ridge)),
+            Scope::Episode => Matrices::Episode(BTreeMap::new()),
+        };
+        Ok(Engine {
+            matrices,
+            moments: RunningMoments::default(),
+            observe_stream: NormalStream::new(config.seed, OBSERVE_STREAM),
+            query_stream: NormalStream::new(config.seed, QUERY_STREAM),
+            rows: 0,
+            last: [0.0; 3],
+            config,
+        })
+    }
+
+    /// The run's config.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// Observes a row-major batch in order: each row gets its bonus, then
+    /// updates its matrix. `env_ids` (one per row) are required in `episode`
+    /// scope and checked but unused in `run` scope. On error nothing changes.
+    pub fn observe(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
+        let count = self.check_batch(rows, env_ids)?;
+        let dim = self.config.dim;
+        let ridge = self.config.ridge;
+        let variance = match &mut self.matrices {
+            Matrices::Run(cov) => {
+                let mut variance = Vec::with_capacity(count);
+                cov.observe(rows, &mut variance);
+                variance
+            }
+            Matrices::Episode(envs) => {
+                let ids = env_ids.unwrap_or_default();
+                let mut variance = vec![0.0; count];
+                for (id, members) in group_rows(ids) {
+                    let cov = envs
+                        .entry(id)
+                        .or_insert_with(|| Covariance::new(dim, ridge));
+                    let gathered: Vec<f64> = members
+                        .iter()
+                        .flat_map(|&i| rows[i * dim..(i + 1) * dim].iter().copied())
+                        .collect();
+                    let mut got = Vec::with_capacity(members.len());
+                    cov.observe(&gathered, &mut got);
+                    for (&i, b) in members.iter().zip(got) {
+                        variance[i] = b;
+                    }
+                }
+                variance
+            }
+        };
+        let bonus = self.raw_bonuses(&variance, Stream::Observe);
+        self.moments.update(&bonus);
+        let reward = self.rewards(&bonus);
+        self.rows += count as u64;
+        let n = count as f64;
+        self.last = [
+            bonus.iter().sum::<f64>() / n,
+            bonus.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            reward.iter().sum::<f64>() / n,
+        ];
+        Ok(Bonuses {
+            variance,
+            bonus,
+            reward,
+        })
+    }
+
+    /// Computes the batch's bonuses against the current state, each row on
+    /// its own, and changes nothing but the separate query stream of `ts`.
+    pub fn query(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
+        let count = self.check_batch(rows, env_ids)?;
+        let dim = self.config.dim;
+        let variance = match &self.matrices {
+            Matrices::Run(cov) => cov.variances(rows),
+            Matrices::Episode(envs) => {
+                let ids = env_ids.unwrap_or_default();
+                let mut variance = vec![0.0; count];
+                for (id, members) in group_rows(ids) {
+                    let gathered: Vec<f64> = members
+                        .iter()
+                        .flat_map(|&i| rows[i * dim..(i + 1) * dim].iter().copied())
+                        .collect();
+                    let got = match envs.get(&id) {
+                        Some(cov) => cov.variances(&gathered),
+                        None => gathered
+                            .chunks(dim)
+                            .map(|r| r.iter().map(|v| v * v).sum::<f64>() / self.config.ridge)
+                            .collect(),
+                    };
+                    for (&i, b) in members.iter().zip(got) {
+                        variance[i] = b;
+                    }
+                }
+                variance
+            }
+        };
+        let bonus = self.raw_bonuses(&variance, Stream::Query);
+        let reward = self.rewards(&bonus);
+        Ok(Bonuses {
+            variance,
+            bonus,
+            reward,
+        })
+    }
+
+    /// Ends the episodes of `env_ids`: in `episode` scope their next rows
+    /// start from `λI` again; in `run` scope this does nothing.
+    pub fn end_episodes(&mut self, env_ids: &[u64]) {
+        if let Matrices::Episode(envs) = &mut self.matrices {
+            for id in env_ids {
+                envs.remove(id);
+            }
+        }
+    }
+
+    /// Rows seen, live matrices and the last batch's bonus figures.
+    pub fn stats(&self) -> Stats {
+        Stats {
+            rows: self.rows,
+            matrices: match &self.matrices {
+                Matrices::Run(_) => 1,
+                Matrices::Episode(envs) => envs.len(),
+            },
+            bonus_std: self.moments.std(),
+            last_mean_bonus: self.last[0],
+            last_max_bonus: self.last[1],
+            last_mean_reward: self.last[2],
+        }
+    }
+
+    /// Validates a batch and returns its row count.
+    fn check_batch(&self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<usize> {
+        let dim = self.config.dim;
+        if rows.is_empty() {
+            return Err(Error::EmptyBatch);
+        }
+        if !rows.len().is_multiple_of(dim) {
+            return Err(Error::WrongDim {
+                expected: dim,
+                got: rows.len(),
+            });
+        }
+        if let Some(i) = rows.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                row: i / dim,
+                column: i % dim,
+                value: rows[i],
+            });
+        }
+        let count = rows.len() / dim;
+        match (env_ids, self.config.scope) {
+            (None, Scope::Episode) => Err(Error::EnvIds(
+                "episode scope needs one env id per row".into(),
+            )),
+            (Some(ids), _) if ids.len() != count => Err(Error::EnvIds(format!(
+                "{} env ids for {count} rows",
+                ids.len()
+            ))),
+            _ => Ok(count),
+        }
+    }
+
+    fn raw_bonuses(&mut self, variance: &[f64], stream: Stream) -> Vec<f64> {
+        let width = |b: f64| match self.config.form {
+            Form::Sqrt => b.sqrt(),
+            Form::Quadratic => b,
+        };
+        match self.config.mode {
+            Mode::Ucb => variance.iter().map(|&b| width(b)).collect(),
+            Mode::Ts => {
+                let draws = match stream {
+                    Stream::Observe => self.observe_stream.draw(variance.len()),
+                    Stream::Query => self.query_stream.draw(variance.len()),
+                };
+                variance
+                    .iter()
+                    .zip(draws)
+                    .map(|(&b, z)| z * width(b))
+                    .collect()
+            }
+        }
+    }
+
+    fn rewards(&self, bonus: &[f64]) -> Vec<f64> {
+        let scale = match self.config.normalize {
+            Normalize::None => 1.0,
+            Normalize::Std => self.moments.scale(),
+        };
+        bonus
+            .iter()
+            .map(|b| self.config.alpha * (b / scale))
+            .collect()
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Stream {
+    Observe,
+    Query,
+}
+
+/// Row indices per env id, each list in row order.
+fn group_rows(ids: &[u64]) -> BTreeMap<u64, Vec<usize>> {
+    let mut groups: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
+    for (i, &id) in ids.iter().enumerate() {
+        groups.entry(id).or_default().push(i);
+    }
+    groups
+}

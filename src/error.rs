@@ -1,0 +1,62 @@
+//! Typed errors. Every rejection names the problem and is raised before any
+//! state changes, so a caller may retry or carry on after an error.
+
+use thiserror::Error;
+
+/// What went wrong with a request to the engine.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum Error {
+    /// A configuration field is out of range or unknown.
+    #[error("invalid config: {field} {reason}")]
+    InvalidConfig {
+        /// The offending field, as named in the contract (`dim`, `ridge`, ...).
+        field: &'static str,
+        /// Why the value was refused.
+        reason: String,
+    },
+    /// The batch's row length does not match the run's `dim`.
+    #[error("wrong embedding length: expected rows of {expected} values, got {got}")]
+    WrongDim {
+        /// The run's `dim`.
+        expected: usize,
+        /// What the caller sent (a row length, or the flat length when it is
+        /// not a multiple of `dim`).
+        got: usize,
+    },
+    /// The batch has no rows.
+    #[error("empty batch: at least one embedding is required")]
+    EmptyBatch,
+    /// A NaN or infinite value in the batch.
+    #[error("non-finite value {value} at row {row}, column {column}")]
+    NonFinite {
+        /// Row of the first offending value.
+        row: usize,
+        /// Column of the first offending value.
+        column: usize,
+        /// The value itself (NaN, inf or -inf).
+        value: f64,
+    },
+    /// `env_ids` are missing where the scope needs them, or do not match the batch.
+    #[error("env ids: {0}")]
+    EnvIds(String),
+    /// Exported state bytes that cannot be imported.
+    #[error("invalid state: {0}")]
+    InvalidState(String),
+}
+
+impl Error {
+    /// A stable, machine-readable code for the error kind (used by transports).
+    pub fn code(&self) -> &'static str {
+        match self {
+            Error::InvalidConfig { .. } => "invalid_config",
+            Error::WrongDim { .. } => "wrong_dim",
+            Error::EmptyBatch => "empty_batch",
+            Error::NonFinite { .. } => "non_finite",
+            Error::EnvIds(_) => "bad_env_ids",
+            Error::InvalidState(_) => "invalid_state",
+        }
+    }
+}
+
+/// Shorthand for results of engine calls.
+pub type Result<T> = std::result::Result<T, Error>;

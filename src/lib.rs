@@ -1,0 +1,32 @@
+//! Litee: exploration bonuses from the critic's own state embedding.
+//!
+//! The bonus of a transition is a linear-bandit width on `φ(s′)`, the
+//! critic's embedding of the next state: UCB `√(φᵀA⁻¹φ)` or a Thompson draw
+//! `N(0, φᵀA⁻¹φ)`, with `A = λI + Σφφᵀ`; the reward becomes `r + α·bonus`.
+//! `shared/bonus-semantics.md` is the exact contract.
+//!
+//! Layers, bottom up:
+//! - [`engine`]: the pure engine (math and state, no I/O);
+//! - [`state`]: versioned bytes of a run's whole state;
+//! - `python` (feature `python`): the in-process pyo3 transport.
+//!
+//! ```
+//! use litee::{Config, Engine};
+//!
+//! let mut engine = Engine::new(Config::new(2)).unwrap();
+//! let out = engine.observe(&[1.0, 0.0, 1.0, 0.0], None).unwrap();
+//! // The second copy of the same row is less novel than the first.
+//! assert!(out.bonus[1] < out.bonus[0]);
+//! ```
+
+pub mod config;
+pub mod engine;
+pub mod error;
+pub mod state;
+
+#[cfg(feature = "python")]
+mod python;
+
+pub use config::{Config, Form, Mode, Normalize, Scope, MAX_DIM};
+pub use engine::{Bonuses, Engine, Stats};
+pub use error::{Error, Result};
