@@ -1,0 +1,17 @@
+"""Litee: exploration bonuses from the critic's own state embedding.
+
+The bonus of a transition is a linear-bandit width on phi(s'), the critic's
+embedding of the next state: UCB sqrt(phi^T A^-1 phi) or a Thompson draw
+N(0, phi^T A^-1 phi), with A = ridge*I + sum phi phi^T. The shaped reward is
+r + alpha * bonus. The math runs in a Rust engine, in-process.
+
+    bonus = litee.Bonus(dim=64, alpha=0.1)
+    out = bonus.observe(embeddings)      # (B, 64) float32 or float64
+    shaped = rewards + out.reward
+"""
+
+from litee._bonus import Bonus, Bonuses
+from litee._engine import STATE_VERSION, LiteeError
+
+__all__ = ["Bonus", "Bonuses", "LiteeError", "STATE_VERSION"]
+__version__ = "0.1.0"

@@ -1,0 +1,119 @@
+"""The core object: one run of the bonus engine."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from litee import _engine
+
+
+class Bonuses(NamedTuple):
+    """Per-row results of `Bonus.observe` or `Bonus.query`, each of shape (B,)."""
+
+    variance: np.ndarray
+    """b = phi^T A^-1 phi."""
+    bonus: np.ndarray
+    """The raw bonus beta (sqrt(b), b, or a Thompson draw of either)."""
+    reward: np.ndarray
+    """alpha * normalised beta: what is added to the env reward."""
+
+
+def _as_rows(embeddings: Any) -> np.ndarray:
+    array = np.asarray(embeddings)
+    if array.dtype not in (np.float32, np.float64):
+        array = array.astype(np.float64)
+    return array
+
+
+def _as_ids(env_ids: Any) -> np.ndarray | None:
+    if env_ids is None:
+        return None
+    ids = np.asarray(env_ids)
+    if ids.ndim == 0:
+        ids = ids.reshape(1)
+    if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+        raise _engine.LiteeError(f"env ids: must be a 1-D array of integers, got {ids.dtype} of shape {ids.shape}")
+    if ids.size and ids.min() < 0:
+        raise _engine.LiteeError(f"env ids: must be >= 0, got {int(ids.min())}")
+    return np.ascontiguousarray(ids, dtype=np.uint64)
+
+
+class Bonus:
+    """One run of Litee bonuses, computed in-process by the Rust engine.
+
+    Args:
+        dim: embedding length d.
+        ridge: lambda; A starts as lambda * I (> 0).
+        alpha: exploration coefficient (>= 0); reward delta is alpha * bonus.
+        mode: "ucb" (sqrt(b)) or "ts" (Thompson draw N(0, b)).
+        scope: "run" (one A shared by all envs) or "episode" (one A per env id,
+            reset when that env's episode ends).
+        form: "sqrt" (Litee) or "quadratic" (E3B's elliptical bonus b).
+        normalize: "none", or "std" to divide by the running std of raw bonuses.
+        seed: seed of the Thompson-sampling draws.
+
+    Invalid input raises `litee.LiteeError` (a ValueError) and changes nothing.
+    The object is safe to share between threads; the engine releases the GIL.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        ridge: float = 1.0,
+        alpha: float = 0.1,
+        mode: str = "ucb",
+        scope: str = "run",
+        form: str = "sqrt",
+        normalize: str = "none",
+        seed: int = 0,
+    ) -> None:
+        self._engine = _engine.Engine(dim, ridge, alpha, mode, scope, form, normalize, seed)
+
+    def observe(self, embeddings: Any, env_ids: Any = None) -> Bonuses:
+        """Bonuses for a (B, d) or (d,) batch, rows applied in order.
+
+        Each row's bonus is computed before its own update, and sees the
+        updates of the rows before it. `env_ids` (one per row) are required in
+        "episode" scope.
+        """
+        return Bonuses(*self._engine.observe(_as_rows(embeddings), _as_ids(env_ids)))
+
+    def query(self, embeddings: Any, env_ids: Any = None) -> Bonuses:
+        """Bonuses against the current state, each row on its own; changes nothing."""
+        return Bonuses(*self._engine.query(_as_rows(embeddings), _as_ids(env_ids)))
+
+    def end_episodes(self, env_ids: Any) -> None:
+        """Marks episode ends: in "episode" scope those envs start from lambda*I again."""
+        self._engine.end_episodes(_as_ids(env_ids))
+
+    def stats(self) -> dict[str, float]:
+        """Rows seen, live matrices, running bonus std and the last batch's mean/max."""
+        return self._engine.stats()
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The run's configuration."""
+        return self._engine.config()
+
+    @property
+    def dim(self) -> int:
+        """Embedding length d."""
+        return self.config["dim"]
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole state, as bytes inside a dict (fits in a torch checkpoint)."""
+        return {"format": "litee", "version": _engine.STATE_VERSION, "state": self._engine.export_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restores `state_dict()`'s output; later results are bit-identical."""
+        try:
+            state = state_dict["state"]
+        except (KeyError, TypeError) as error:
+            raise _engine.LiteeError("invalid state: expected the dict returned by state_dict()") from error
+        self._engine.import_state(bytes(state))
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in self.config.items())
+        return f"litee.Bonus({fields})"
