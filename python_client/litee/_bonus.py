@@ -114,6 +114,13 @@ class Bonus:
             raise _engine.LiteeError("invalid state: expected the dict returned by state_dict()") from error
         self._engine.import_state(bytes(state))
 
+    def __getstate__(self) -> dict[str, Any]:
+        return self.state_dict()
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._engine = _engine.Engine(1, 1.0, 0.0, "ucb", "run", "sqrt", "none", 0)
+        self.load_state_dict(state)
+
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in self.config.items())
         return f"litee.Bonus({fields})"

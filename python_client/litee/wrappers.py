@@ -70,11 +70,11 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         update: bool = True,
         **config: Any,
     ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, update=update)
+        self._holder = _BonusHolder(bonus, config)
+        gym.utils.RecordConstructorArgs.__init__(self, embed_fn=embed_fn, bonus=bonus, update=update, **config)
         gym.Wrapper.__init__(self, env)
         self.embed_fn = embed_fn
         self.update = update
-        self._holder = _BonusHolder(bonus, config)
 
     @property
     def bonus(self) -> Bonus | None:

@@ -195,6 +195,14 @@ def test_state_round_trip_is_bit_identical():
     assert original.state_dict() == restored.state_dict()
 
 
+def test_a_bonus_pickles_with_its_state():
+    bonus = litee.Bonus(3, mode="ts", seed=4)
+    bonus.observe(np.eye(3))
+    copy = pickle.loads(pickle.dumps(bonus))
+    assert copy.config == bonus.config
+    assert np.array_equal(copy.observe(np.ones(3)).bonus, bonus.observe(np.ones(3)).bonus)
+
+
 def test_state_fits_in_a_torch_checkpoint(tmp_path):
     torch = pytest.importorskip("torch")
     bonus = litee.Bonus(4, mode="ts")
