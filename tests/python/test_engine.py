@@ -5,9 +5,10 @@ import threading
 
 import numpy as np
 import pytest
-from oracle import Oracle, draws_of
 
 import litee
+
+from oracle import Oracle, draws_of
 
 
 def unit_rows(rng, n, d):

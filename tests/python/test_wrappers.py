@@ -6,10 +6,11 @@ import pytest
 from gymnasium.utils import env_checker
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
-from oracle import Oracle
 
 import litee
 from litee.wrappers import LiteeBonus, VectorLiteeBonus
+
+from oracle import Oracle
 
 D = 6
 

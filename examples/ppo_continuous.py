@@ -1,0 +1,266 @@
+"""PPO for continuous control with the Litee exploration bonus.
+
+CleanRL's ppo_continuous_action.py, readable top to bottom, with one change:
+the vector env is wrapped in `litee.wrappers.VectorLiteeBonus`, which embeds
+each transition's next observation with the critic's penultimate layer and
+adds alpha * bonus to the reward PPO learns from. Episodic returns are the
+env's own (recorded before any reward shaping).
+
+    python examples/ppo_continuous.py --litee ucb --total-timesteps 200000
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import random
+import time
+from collections import deque
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.optim as optim
+from torch.distributions.normal import Normal
+from tqdm import tqdm
+
+import litee
+from litee.wrappers import VectorLiteeBonus
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-id", default="Swimmer-v5")
+    p.add_argument("--total-timesteps", type=int, default=200_000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ucb", help="exploration bonus mode")
+    p.add_argument("--litee-alpha", type=float, default=0.1, help="bonus coefficient (paper, Swimmer: 0.1)")
+    p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
+    p.add_argument("--num-envs", type=int, default=1)
+    p.add_argument("--num-steps", type=int, default=2048, help="steps per env per rollout")
+    p.add_argument("--learning-rate", type=float, default=3e-4)
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--gae-lambda", type=float, default=0.95)
+    p.add_argument("--num-minibatches", type=int, default=32)
+    p.add_argument("--update-epochs", type=int, default=10)
+    p.add_argument("--clip-coef", type=float, default=0.2)
+    p.add_argument("--ent-coef", type=float, default=0.0)
+    p.add_argument("--vf-coef", type=float, default=0.5)
+    p.add_argument("--max-grad-norm", type=float, default=0.5)
+    p.add_argument("--torch-threads", type=int, default=1, help="small nets run fastest on one thread")
+    p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__<litee>__<seed>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
+    args = p.parse_args(argv)
+    args.batch_size = args.num_envs * args.num_steps
+    args.minibatch_size = args.batch_size // args.num_minibatches
+    args.num_iterations = max(1, args.total_timesteps // args.batch_size)
+    return args
+
+
+def make_env(env_id, gamma):
+    def thunk():
+        env = gym.make(env_id)
+        env = gym.wrappers.FlattenObservation(env)
+        env = gym.wrappers.RecordEpisodeStatistics(env)  # extrinsic returns, before any shaping
+        env = gym.wrappers.ClipAction(env)
+        env = gym.wrappers.NormalizeObservation(env)
+        env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)
+        env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+        env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        return env
+
+    return thunk
+
+
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim, act_dim):
+        super().__init__()
+        # The critic's body; its 64-unit output is the Litee embedding phi(s).
+        self.critic_body = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
+        )
+        self.critic_head = layer_init(nn.Linear(64, 1), std=1.0)
+        self.actor_mean = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, act_dim), std=0.01),
+        )
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def critic_embedding(self, x):
+        return self.critic_body(x)
+
+    def get_value(self, x):
+        return self.critic_head(self.critic_body(x))
+
+    def get_action_and_value(self, x, action=None):
+        action_mean = self.actor_mean(x)
+        action_std = torch.exp(self.actor_logstd.expand_as(action_mean))
+        probs = Normal(action_mean, action_std)
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.get_value(x)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    run_dir = args.output or Path("runs") / f"{args.env_id}__{args.litee}__{args.seed}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = True
+    torch.set_num_threads(args.torch_threads)
+    device = torch.device("cpu")
+
+    envs = gym.vector.SyncVectorEnv([make_env(args.env_id, args.gamma) for _ in range(args.num_envs)])
+    assert isinstance(envs.single_action_space, gym.spaces.Box), "only continuous action spaces are supported"
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    act_dim = int(np.prod(envs.single_action_space.shape))
+    agent = Agent(obs_dim, act_dim).to(device)
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+
+    bonus = None
+    if args.litee != "off":
+        bonus = litee.Bonus(dim=64, ridge=args.litee_ridge, alpha=args.litee_alpha, mode=args.litee, seed=args.seed)
+
+        @torch.no_grad()
+        def embed(next_obs):
+            return agent.critic_embedding(torch.as_tensor(next_obs, dtype=torch.float32, device=device))
+
+        envs = VectorLiteeBonus(envs, embed, bonus)
+
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
+    actions = torch.zeros((args.num_steps, args.num_envs, act_dim))
+    logprobs = torch.zeros((args.num_steps, args.num_envs))
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    dones = torch.zeros((args.num_steps, args.num_envs))
+    values = torch.zeros((args.num_steps, args.num_envs))
+
+    csv_file = open(run_dir / "curve.csv", "w", newline="")
+    curve = csv.writer(csv_file)
+    curve.writerow(["iteration", "global_step", "episodic_return", "episodes", "litee_bonus", "sps"])
+    recent_returns = deque(maxlen=10)
+
+    global_step = 0
+    start_time = time.time()
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
+    next_done = torch.zeros(args.num_envs)
+    progress = tqdm(total=args.num_iterations * args.batch_size, unit="step", disable=args.no_progress)
+
+    for iteration in range(1, args.num_iterations + 1):
+        frac = 1.0 - (iteration - 1.0) / args.num_iterations
+        optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+        iteration_returns, bonus_sum = [], 0.0
+
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            obs[step] = next_obs
+            dones[step] = next_done
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+
+            next_obs, reward, terminations, truncations, infos = envs.step(action.numpy())
+            rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+            next_done = torch.as_tensor(np.logical_or(terminations, truncations), dtype=torch.float32)
+            next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
+            bonus_sum += float(np.sum(infos.get("litee_bonus", 0.0)))
+            for i in np.flatnonzero(infos.get("_episode", [])):
+                iteration_returns.append(float(infos["episode"]["r"][i]))
+        recent_returns.extend(iteration_returns)
+
+        # Generalized advantage estimation (on the shaped reward).
+        with torch.no_grad():
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(rewards)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                nextnonterminal = 1.0 - (next_done if t == args.num_steps - 1 else dones[t + 1])
+                nextvalues = next_value if t == args.num_steps - 1 else values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        b_obs = obs.reshape((-1, obs_dim))
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape((-1, act_dim))
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        b_inds = np.arange(args.batch_size)
+        for _ in range(args.update_epochs):
+            np.random.shuffle(b_inds)
+            for start in range(0, args.batch_size, args.minibatch_size):
+                mb_inds = b_inds[start : start + args.minibatch_size]
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+                mb_advantages = b_advantages[mb_inds]
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                newvalue = newvalue.view(-1)
+                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(
+                    newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef
+                )
+                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+
+                loss = pg_loss - args.ent_coef * entropy.mean() + v_loss * args.vf_coef
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+
+        sps = global_step / (time.time() - start_time)
+        mean_bonus = bonus_sum / args.batch_size
+        mean_return = float(np.mean(iteration_returns)) if iteration_returns else ""
+        curve.writerow([iteration, global_step, mean_return, len(iteration_returns), mean_bonus, round(sps)])
+        csv_file.flush()
+        shown = f"{np.mean(recent_returns):.1f}" if recent_returns else "-"
+        progress.update(args.batch_size)
+        progress.set_postfix(ret=shown, bonus=f"{mean_bonus:.4f}", sps=round(sps))
+        if args.no_progress:
+            print(f"step {global_step}: return {shown}, bonus {mean_bonus:.4f}, {round(sps)} steps/s", flush=True)
+
+    progress.close()
+    csv_file.close()
+    envs.close()
+    elapsed = time.time() - start_time
+    final = f"{np.mean(recent_returns):.2f}" if recent_returns else "n/a (no episode finished)"
+    print(f"\n{args.env_id}, PPO, litee={args.litee}, seed {args.seed}")
+    print(f"  steps:           {global_step} in {elapsed:.0f}s ({global_step / elapsed:.0f} steps/s)")
+    print(f"  episodic return: {final} (mean of the last {len(recent_returns)} episodes, extrinsic)")
+    if bonus is not None:
+        stats = bonus.stats()
+        print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
+    print(f"  curve:           {run_dir / 'curve.csv'}")
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    main()
