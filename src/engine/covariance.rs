@@ -18,17 +18,17 @@
 //! (one lower-triangular rank-k product per fold) and every
 //! [`reanchor_interval`] rows the anchor is recomputed from it by Cholesky.
 
-use nalgebra::{DMatrix, DMatrixView};
+use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use super::kernels::{axpy, dot, matvec_rows, transposed_matvec};
+use super::kernels::{
+    dot, forward_solve, forward_substitution_rows, lower_rank_update, matvec_rows, mirror_lower,
+    transposed_matvec_rows, Strided,
+};
 use crate::error::{Error, Result};
 
 /// Rows kept beside the anchor before they are folded into it.
 pub const BLOCK: usize = 64;
-
-/// Column panel width of the lower-triangular rank-k update.
-const PANEL: usize = 64;
 
 /// Rows of a query that share one pass over the anchor.
 const QUERY_CHUNK: usize = 16;
@@ -84,14 +84,16 @@ impl Covariance {
     /// `b = φᵀ A⁻¹ φ` for each row of `rows` (row-major), without updating.
     pub fn variances(&self, rows: &[f64]) -> Vec<f64> {
         let dim = self.dim();
+        let k = self.pending_rows();
         let mut u = vec![0.0; QUERY_CHUNK * dim];
-        let mut h = vec![0.0; BLOCK];
+        let mut m = vec![0.0; BLOCK];
         let mut out = Vec::with_capacity(rows.len() / dim);
         for chunk in rows.chunks(QUERY_CHUNK * dim) {
             let u = &mut u[..chunk.len()];
             matvec_rows(self.anchor.as_slice(), dim, chunk, u);
             for (phi, u) in chunk.chunks_exact(dim).zip(u.chunks_exact(dim)) {
-                out.push(self.variance(phi, u, &mut h));
+                transposed_matvec_rows(&self.projected, BLOCK, k, phi, dim, &mut m);
+                out.push(self.variance(phi, u, &mut m, k));
             }
         }
         out
@@ -102,16 +104,28 @@ impl Covariance {
     pub fn observe(&mut self, mut rows: &[f64], variances: &mut Vec<f64>) {
         let dim = self.dim();
         let mut u = vec![0.0; BLOCK.min(rows.len() / dim) * dim];
-        let mut h = vec![0.0; BLOCK];
+        let mut m = vec![0.0; BLOCK.min(rows.len() / dim) * BLOCK];
         while !rows.is_empty() {
-            // Rows up to the next fold share the anchor.
-            let take = (BLOCK - self.pending_rows()).min(rows.len() / dim);
+            // Rows up to the next fold share the anchor: project them all,
+            // store their `u`, then take each row's products with the
+            // pending rows before it.
+            let base = self.pending_rows();
+            let take = (BLOCK - base).min(rows.len() / dim);
             let (chunk, rest) = rows.split_at(take * dim);
             let u = &mut u[..chunk.len()];
+            let m = &mut m[..take * BLOCK];
             matvec_rows(self.anchor.as_slice(), dim, chunk, u);
-            for (phi, u) in chunk.chunks_exact(dim).zip(u.chunks_exact(dim)) {
-                let b = self.variance(phi, u, &mut h);
-                self.push(phi, u, &h, b);
+            for (i, line) in self.projected.chunks_exact_mut(BLOCK).enumerate() {
+                for (r, value) in line[base..base + take].iter_mut().enumerate() {
+                    *value = u[r * dim + i];
+                }
+            }
+            transposed_matvec_rows(&self.projected, BLOCK, base, chunk, dim, m);
+            let pairs = chunk.chunks_exact(dim).zip(u.chunks_exact(dim));
+            for (r, (phi, u)) in pairs.enumerate() {
+                let h = &mut m[r * BLOCK..(r + 1) * BLOCK];
+                let b = self.variance(phi, u, h, base + r);
+                self.push(phi, h, b);
                 variances.push(b);
             }
             if self.pending_rows() == BLOCK {
@@ -121,30 +135,21 @@ impl Covariance {
         }
     }
 
-    /// `b` for one row given `u = X₀φ`; leaves `h = S⁻¹m` in `h`.
-    fn variance(&self, phi: &[f64], u: &[f64], h: &mut [f64]) -> f64 {
-        let k = self.pending_rows();
-        transposed_matvec(&self.projected, BLOCK, k, phi, h);
-        let mut b = dot(phi, u);
-        for j in 0..k {
-            let s_j = &self.factor[j * BLOCK..j * BLOCK + j + 1];
-            h[j] = (h[j] - dot(&s_j[..j], &h[..j])) / s_j[j];
-            b -= h[j] * h[j];
-        }
+    /// `b` for one row given `u = X₀φ` and `m_j = φ · u_j` for the `k`
+    /// pending rows; turns `m` into `h = S⁻¹m` in place.
+    fn variance(&self, phi: &[f64], u: &[f64], h: &mut [f64], k: usize) -> f64 {
+        let b = dot(phi, u) - forward_solve(&self.factor, BLOCK, k, h);
         // A quadratic form of a positive definite matrix; only rounding can
         // take it below zero.
         b.max(0.0)
     }
 
-    /// Appends a row with its `u`, `h` and `b` to the pending block.
-    fn push(&mut self, phi: &[f64], u: &[f64], h: &[f64], b: f64) {
+    /// Appends a row, whose `u` is already stored, with its `h` and `b`.
+    fn push(&mut self, phi: &[f64], h: &[f64], b: f64) {
         let k = self.pending_rows();
         let row = &mut self.factor[k * BLOCK..(k + 1) * BLOCK];
         row[..k].copy_from_slice(&h[..k]);
         row[k] = (1.0 + b).sqrt();
-        for (i, &value) in u.iter().enumerate() {
-            self.projected[i * BLOCK + k] = value;
-        }
         self.pending.extend_from_slice(phi);
     }
 
@@ -152,28 +157,25 @@ impl Covariance {
     fn fold(&mut self) {
         let dim = self.dim();
         let k = self.pending_rows();
-        // Z = S⁻¹ U by forward substitution on rows of U, read out of the
-        // transposed store.
+        // Z = S⁻¹ U on contiguous rows of U, read out of the transposed store.
         let mut z = vec![0.0; k * dim];
-        for (i, &value) in self.projected.iter().enumerate() {
-            let (row, col) = (i / BLOCK, i % BLOCK);
-            if col < k {
-                z[col * dim + row] = value;
+        for (i, line) in self.projected.chunks_exact(BLOCK).enumerate() {
+            for (j, &value) in line[..k].iter().enumerate() {
+                z[j * dim + i] = value;
             }
         }
-        for i in 0..k {
-            let (solved, rest) = z.split_at_mut(i * dim);
-            let z_i = &mut rest[..dim];
-            for (j, z_j) in solved.chunks_exact(dim).enumerate() {
-                axpy(-self.factor[i * BLOCK + j], z_j, z_i);
-            }
-            let pivot = self.factor[i * BLOCK + i];
-            z_i.iter_mut().for_each(|v| *v /= pivot);
-        }
-        // Column r of `z_t` is row r of Z.
-        let z_t = DMatrixView::from_slice(&z, dim, k);
-        self.anchor.gemm(-1.0, &z_t, &z_t.transpose(), 1.0);
-        lower_rank_update(&mut self.exact, &self.pending, k);
+        forward_substitution_rows(&self.factor, BLOCK, k, &mut z, dim);
+        // X₀ −= Zᵀ Z and A₀ += Φᵀ Φ on the lower triangles, then mirror X₀.
+        let columns = |values| Strided {
+            values,
+            rows: dim,
+            columns: k,
+            row_stride: 1,
+            column_stride: dim,
+        };
+        lower_rank_update(&mut self.anchor, -1.0, columns(&z));
+        lower_rank_update(&mut self.exact, 1.0, columns(&self.pending));
+        mirror_lower(self.anchor.as_mut_slice(), dim);
         self.pending.clear();
         self.since_anchor += k as u64;
         if self.since_anchor >= reanchor_interval(dim) {
@@ -234,23 +236,6 @@ impl Covariance {
             ));
         }
         Ok(())
-    }
-}
-
-/// `target += Σ_r row_r row_rᵀ` on the lower triangle, for `count` row-major
-/// rows, one matrix product per column panel.
-fn lower_rank_update(target: &mut DMatrix<f64>, rows: &[f64], count: usize) {
-    let dim = target.nrows();
-    for start in (0..dim).step_by(PANEL) {
-        let width = PANEL.min(dim - start);
-        let tail = &rows[start..count * dim];
-        // (dim - start) × count: column r is row r from `start` on.
-        let left = DMatrixView::from_slice_with_strides(tail, dim - start, count, 1, dim);
-        // count × width: row r is row r's `start..start + width`.
-        let right = DMatrix::from_fn(count, width, |r, c| tail[r * dim + c]);
-        target
-            .view_mut((start, start), (dim - start, width))
-            .gemm(1.0, &left, &right, 1.0);
     }
 }
 

@@ -1,0 +1,193 @@
+"""Engine throughput and accuracy: litee against the usual ways to keep A^-1.
+
+Every contender observes the same unit-norm random embeddings in batches of
+B, computing each row's in-order variance b = phi^T A^-1 phi and updating A.
+All run single-threaded in this one process (BLAS pinned to one thread):
+
+- litee: the Rust engine through its Python API (`Bonus.observe`);
+- listing-1: the paper's Listing 1, torch.inverse of A every step (float32);
+- e3b-torch-sm: E3B's torch Sherman-Morrison update of A^-1 (float32);
+- numpy-sm: Sherman-Morrison in numpy (float64);
+- numpy-woodbury: one Woodbury update per batch in numpy (float64).
+
+Accuracy is the largest relative error of b on probe embeddings against a
+Cholesky solve of the explicitly summed A (float64), after every row a
+contender processed. Each contender runs for about --seconds.
+
+    python bench/bench_engine.py            # d in {64, 256, 512}, B in {1, 16, 64}
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[var] = "1"
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import litee  # noqa: E402
+
+torch.set_num_threads(1)
+RIDGE = 1.0
+
+
+class Litee:
+    name = "litee"
+
+    def __init__(self, d):
+        self.bonus = litee.Bonus(d, ridge=RIDGE)
+
+    def observe(self, rows):
+        self.bonus.observe(rows)
+
+    def variances(self, probes):
+        return self.bonus.query(probes).variance
+
+
+class Listing1:
+    """The paper's Listing 1: invert the covariance at every step."""
+
+    name = "listing-1"
+
+    def __init__(self, d):
+        self.cov = torch.eye(d) * RIDGE
+
+    def observe(self, rows):
+        for emb in torch.as_tensor(rows, dtype=torch.float32):
+            cov_inverse = torch.inverse(self.cov)
+            bonus = torch.matmul(emb.T, torch.matmul(cov_inverse, emb))
+            float(np.sqrt(bonus.item()))
+            self.cov += torch.outer(emb, emb)
+
+    def variances(self, probes):
+        p = torch.as_tensor(probes, dtype=torch.float32)
+        return ((p @ torch.inverse(self.cov)) * p).sum(1).double().numpy()
+
+
+class E3BTorch:
+    """E3B's elliptical bonus update: Sherman-Morrison on A^-1, in torch."""
+
+    name = "e3b-torch-sm"
+
+    def __init__(self, d):
+        self.cov_inverse = torch.eye(d) * (1.0 / RIDGE)
+
+    def observe(self, rows):
+        for h in torch.as_tensor(rows, dtype=torch.float32):
+            u = torch.mv(self.cov_inverse, h)
+            b = torch.dot(h, u).item()
+            torch.outer(u, u, out=self._outer(u))
+            self.cov_inverse.sub_(self.outer.mul_(1.0 / (1.0 + b)))
+
+    def _outer(self, u):
+        if not hasattr(self, "outer"):
+            self.outer = torch.empty(len(u), len(u))
+        return self.outer
+
+    def variances(self, probes):
+        p = torch.as_tensor(probes, dtype=torch.float32)
+        return ((p @ self.cov_inverse) * p).sum(1).double().numpy()
+
+
+class NumpySM:
+    """Sherman-Morrison in numpy, float64, updating A^-1 in place."""
+
+    name = "numpy-sm"
+
+    def __init__(self, d):
+        self.inv = np.eye(d) / RIDGE
+
+    def observe(self, rows):
+        for phi in rows:
+            u = self.inv @ phi
+            b = phi @ u
+            self.inv -= np.outer(u, u / (1.0 + b))
+
+    def variances(self, probes):
+        return ((probes @ self.inv) * probes).sum(1)
+
+
+class NumpyWoodbury:
+    """One Woodbury update per batch; in-order b from the Cholesky pivots of I + M."""
+
+    name = "numpy-woodbury"
+
+    def __init__(self, d):
+        self.inv = np.eye(d) / RIDGE
+
+    def observe(self, rows):
+        u = rows @ self.inv
+        m = u @ rows.T
+        factor = np.linalg.cholesky(np.eye(len(rows)) + m)
+        np.diag(factor) ** 2 - 1.0  # the in-order variances
+        z = np.linalg.solve(factor, u)
+        self.inv -= z.T @ z
+
+    def variances(self, probes):
+        return ((probes @ self.inv) * probes).sum(1)
+
+
+CONTENDERS = [Litee, Listing1, E3BTorch, NumpySM, NumpyWoodbury]
+
+
+def exact_variances(rows, probes):
+    a = RIDGE * np.eye(rows.shape[1]) + rows.T @ rows
+    c = np.linalg.cholesky(a)
+    y = np.linalg.solve(c, probes.T)
+    return (y * y).sum(0)
+
+
+def measure(contender_cls, pool, batch, probes, seconds):
+    contender = contender_cls(pool.shape[1])
+    contender.observe(pool[:batch])  # warm up
+    done, start = batch, time.perf_counter()
+    while done + batch <= len(pool) and time.perf_counter() - start < seconds:
+        contender.observe(pool[done : done + batch])
+        done += batch
+    elapsed = time.perf_counter() - start
+    rate = (done - batch) / elapsed
+    exact = exact_variances(pool[:done], probes)
+    error = float(np.max(np.abs(contender.variances(probes) - exact) / exact))
+    return rate, error, done
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dims", type=int, nargs="+", default=[64, 256, 512])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
+    parser.add_argument("--seconds", type=float, default=1.5, help="time per contender and setting")
+    parser.add_argument("--rows", type=int, default=400_000, help="embedding pool size per setting")
+    args = parser.parse_args()
+
+    rng = np.random.default_rng(0)
+    print(f"litee {litee.__version__}, numpy {np.__version__}, torch {torch.__version__}, one thread each")
+    header = f"{'d':>4} {'B':>3}  {'contender':<15} {'embeddings/s':>13} {'rows':>8} {'max rel err':>12}"
+    summary = []
+    for d in args.dims:
+        pool = rng.standard_normal((args.rows, d))
+        pool /= np.linalg.norm(pool, axis=1, keepdims=True)
+        probes = pool[-16:]
+        for batch in args.batches:
+            print("\n" + header)
+            rates = {}
+            for cls in CONTENDERS:
+                rate, error, done = measure(cls, pool[:-16], batch, probes, args.seconds)
+                rates[cls.name] = rate
+                print(f"{d:>4} {batch:>3}  {cls.name:<15} {rate:>13,.0f} {done:>8} {error:>12.1e}", flush=True)
+            best_name = max((n for n in rates if n != "litee"), key=rates.get)
+            ratio = rates["litee"] / rates[best_name]
+            summary.append((d, batch, rates["litee"], best_name, rates[best_name], ratio))
+            print(f"{'':>10}litee / best baseline ({best_name}): {ratio:.2f}x")
+
+    print("\n| d | B | litee embeddings/s | best baseline | its embeddings/s | litee / best |")
+    print("|---|---|---|---|---|---|")
+    for d, batch, rate, best_name, best, ratio in summary:
+        print(f"| {d} | {batch} | {rate:,.0f} | {best_name} | {best:,.0f} | {ratio:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
