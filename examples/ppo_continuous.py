@@ -75,7 +75,7 @@ def make_env(env_id, gamma):
     return thunk
 
 
-def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+def layer_init(layer, std=2**0.5, bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
     return layer
@@ -122,7 +122,7 @@ def main(argv=None):
     run_dir.mkdir(parents=True, exist_ok=True)
 
     random.seed(args.seed)
-    np.random.seed(args.seed)
+    rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = True
     torch.set_num_threads(args.torch_threads)
@@ -209,7 +209,7 @@ def main(argv=None):
 
         b_inds = np.arange(args.batch_size)
         for _ in range(args.update_epochs):
-            np.random.shuffle(b_inds)
+            rng.shuffle(b_inds)
             for start in range(0, args.batch_size, args.minibatch_size):
                 mb_inds = b_inds[start : start + args.minibatch_size]
                 _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Sets up a checkout on a fresh machine: a virtual environment in .venv with
+# the pinned Python tools, and the litee package built from this checkout
+# (Rust engine in release mode) into it. Safe to run again: it only redoes
+# what changed.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+command -v cargo >/dev/null || { echo "setup: cargo (Rust) is required: https://rustup.rs" >&2; exit 1; }
+python="${PYTHON:-python3}"
+"$python" -c 'import sys; sys.exit(sys.version_info < (3, 9))' \
+  || { echo "setup: Python >= 3.9 is required" >&2; exit 1; }
+
+if [ ! -x .venv/bin/python ]; then
+  "$python" -m venv .venv
+fi
+stamp=.venv/.requirements-installed
+if [ ! -f "$stamp" ] || ! cmp -s requirements-dev.txt "$stamp"; then
+  .venv/bin/python -m pip install --quiet --upgrade pip
+  .venv/bin/python -m pip install --quiet -r requirements-dev.txt
+  cp requirements-dev.txt "$stamp"
+fi
+# maturin rebuilds only when the Rust or Python sources changed.
+(cd python_client && VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH" maturin develop --release --quiet)
+echo "setup: ready (.venv with litee $(.venv/bin/python -c 'import litee; print(litee.__version__)'))"
