@@ -164,7 +164,7 @@ def main():
     parser.add_argument("--dims", type=int, nargs="+", default=[64, 256, 512])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
     parser.add_argument("--seconds", type=float, default=1.5, help="time per contender and setting")
-    parser.add_argument("--rows", type=int, default=400_000, help="embedding pool size per setting")
+    parser.add_argument("--rows", type=int, default=1_000_000, help="embedding pool size (capped at 1 GB)")
     args = parser.parse_args()
 
     rng = np.random.default_rng(0)
@@ -172,7 +172,7 @@ def main():
     header = f"{'d':>4} {'B':>3}  {'contender':<15} {'embeddings/s':>13} {'rows':>8} {'max rel err':>12}"
     summary = []
     for d in args.dims:
-        pool = rng.standard_normal((args.rows, d))
+        pool = rng.standard_normal((min(args.rows, 125_000_000 // d), d))
         pool /= np.linalg.norm(pool, axis=1, keepdims=True)
         probes = pool[-16:]
         for batch in args.batches:

@@ -238,6 +238,5 @@ fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyEngine>()?;
     m.add("LiteeError", m.py().get_type::<LiteeError>())?;
     m.add("STATE_VERSION", crate::state::STATE_VERSION)?;
-    m.add("BLOCK", crate::engine::BLOCK)?;
     Ok(())
 }

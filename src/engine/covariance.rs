@@ -1,80 +1,80 @@
 //! One bandit's design matrix `A = λI + Σ φφᵀ`.
 //!
-//! The matrix is kept as an *anchor* inverse `X₀ = A₀⁻¹` plus the `k` rows
-//! seen since (at most [`BLOCK`]). With `u_j = X₀ φ_j` and `I + M = S Sᵀ` the
-//! Cholesky factor of the pending rows' `M_ij = φ_iᵀ X₀ φ_j`, Woodbury gives
-//! for a new row `φ` (with `u = X₀φ`, `m_j = φᵀ u_j`, `h = S⁻¹ m`)
+//! `A` is kept as an *anchor* `A₀`, exactly accumulated, with its Cholesky
+//! factor `A₀ = L Lᵀ`, plus the `k` rows seen since (at most
+//! [`pending_capacity`]). With `y_j = L⁻¹ φ_j` and `I + Y Yᵀ = S Sᵀ` the
+//! Cholesky factor of the pending rows, Woodbury gives for a new row `φ`
+//! (with `y = L⁻¹φ`, `m_j = y · y_j`, `h = S⁻¹ m`)
 //!
-//! `b = φᵀ A⁻¹ φ = φᵀu − |h|²`,
+//! `b = φᵀ A⁻¹ φ = |y|² − |h|²`,
 //!
-//! and `[h, √(1 + b)]` is the next row of `S`. A row costs one matrix-vector
-//! product and `O(k·d)` more, never an inversion. Rows of one batch share
-//! the pass over `X₀`, yet each row's arithmetic is the same as if it came
-//! alone, so batching never changes a result. Every [`BLOCK`] rows the block
-//! is folded into the anchor, `X₀ ← X₀ − Zᵀ Z` with `Z = S⁻¹ U`, as one
-//! matrix product.
+//! and `[h, √(1 + b)]` is the next row of `S`. A row costs one triangular
+//! solve (`d²/2`) and `O(k·d)` more, never an inversion. When the block is
+//! full its rows are added to `A₀` as one rank-k product and `A₀` is factored
+//! again, so the anchor is exact and nothing drifts. The block also closes
+//! early should `|y|²` grow past [`CANCELLATION_GUARD`] times `b`, which
+//! bounds the rounding error of the subtraction.
 //!
-//! Woodbury folds drift, so the exact `A` is accumulated beside the anchor
-//! (one lower-triangular rank-k product per fold) and every
-//! [`reanchor_interval`] rows the anchor is recomputed from it by Cholesky.
+//! Rows of one batch share each pass over `L`, yet each row's arithmetic is
+//! the same as if it came alone, so batching never changes a result.
 
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::kernels::{
-    dot, forward_solve, forward_substitution_rows, lower_rank_update, matvec_rows, mirror_lower,
+    cholesky_in_place, dot, forward_solve, lower_rank_update, lower_solve_rows,
     transposed_matvec_rows, Strided,
 };
 use crate::error::{Error, Result};
 
-/// Rows kept beside the anchor before they are folded into it.
-pub const BLOCK: usize = 64;
+/// The block closes once `|y|²` exceeds `b` by this factor: `|y|² − |h|²`
+/// then loses at most six of its sixteen digits.
+pub const CANCELLATION_GUARD: f64 = 1e6;
 
-/// Rows of a query that share one pass over the anchor.
+/// Rows of a query that share one pass over the factor.
 const QUERY_CHUNK: usize = 16;
 
-/// Rows between two recomputations of the anchor from the exact matrix.
-///
-/// The recomputation costs `O(d³)`; this spacing keeps it to a few percent of
-/// the `O(d²)`-per-row work, while drift stays orders of magnitude under the
-/// contract's 1e-6 bound (see the accuracy tests).
-pub fn reanchor_interval(dim: usize) -> u64 {
-    (32 * dim as u64).max(4096)
+/// Rows kept beside the anchor before it is factored again: about `d/2`,
+/// balancing the `O(k·d)` per-row correction against the `O(d³)` factoring.
+pub fn pending_capacity(dim: usize) -> usize {
+    dim.div_ceil(2).next_multiple_of(16).clamp(16, 256)
 }
 
 /// The state of one design matrix.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Covariance {
-    /// `X₀ = A₀⁻¹`, both triangles.
-    anchor: DMatrix<f64>,
-    /// `A₀ = λI + Σ φφᵀ` over every folded row (lower triangle).
+    /// `A₀ = λI + Σ φφᵀ` over every anchored row (lower triangle).
     exact: DMatrix<f64>,
-    /// Rows since the last fold, row-major.
+    /// `L` with `A₀ = L Lᵀ` (lower triangle).
+    factor: DMatrix<f64>,
+    /// Rows since the anchor, row-major.
     pending: Vec<f64>,
-    /// `d×BLOCK` row-major: column `j` is `u_j = X₀ φ_j` of pending row `j`.
-    projected: Vec<f64>,
-    /// `S`, row-major `BLOCK×BLOCK`; its first `k` rows are set.
-    factor: Vec<f64>,
-    /// Rows folded since the anchor was last recomputed.
-    since_anchor: u64,
+    /// `d×capacity` row-major: column `j` is `y_j = L⁻¹ φ_j` of pending row `j`.
+    solved: Vec<f64>,
+    /// `S`, row-major `capacity×capacity`; its first `k` rows are set.
+    small: Vec<f64>,
 }
 
 impl Covariance {
     /// `A = λI` for embeddings of length `dim`.
     pub fn new(dim: usize, ridge: f64) -> Self {
+        let capacity = pending_capacity(dim);
         Covariance {
-            anchor: DMatrix::from_diagonal_element(dim, dim, 1.0 / ridge),
             exact: DMatrix::from_diagonal_element(dim, dim, ridge),
-            pending: Vec::with_capacity(BLOCK * dim),
-            projected: vec![0.0; dim * BLOCK],
-            factor: vec![0.0; BLOCK * BLOCK],
-            since_anchor: 0,
+            factor: DMatrix::from_diagonal_element(dim, dim, ridge.sqrt()),
+            pending: Vec::new(),
+            solved: vec![0.0; dim * capacity],
+            small: vec![0.0; capacity * capacity],
         }
     }
 
     /// The embedding length.
     pub fn dim(&self) -> usize {
-        self.anchor.nrows()
+        self.exact.nrows()
+    }
+
+    fn capacity(&self) -> usize {
+        pending_capacity(self.dim())
     }
 
     fn pending_rows(&self) -> usize {
@@ -84,16 +84,15 @@ impl Covariance {
     /// `b = φᵀ A⁻¹ φ` for each row of `rows` (row-major), without updating.
     pub fn variances(&self, rows: &[f64]) -> Vec<f64> {
         let dim = self.dim();
-        let k = self.pending_rows();
-        let mut u = vec![0.0; QUERY_CHUNK * dim];
-        let mut m = vec![0.0; BLOCK];
+        let (k, capacity) = (self.pending_rows(), self.capacity());
+        let mut h = vec![0.0; capacity];
         let mut out = Vec::with_capacity(rows.len() / dim);
         for chunk in rows.chunks(QUERY_CHUNK * dim) {
-            let u = &mut u[..chunk.len()];
-            matvec_rows(self.anchor.as_slice(), dim, chunk, u);
-            for (phi, u) in chunk.chunks_exact(dim).zip(u.chunks_exact(dim)) {
-                transposed_matvec_rows(&self.projected, BLOCK, k, phi, dim, &mut m);
-                out.push(self.variance(phi, u, &mut m, k));
+            let mut y = chunk.to_vec();
+            lower_solve_rows(self.factor.as_slice(), dim, &mut y);
+            for y in y.chunks_exact(dim) {
+                transposed_matvec_rows(&self.solved, capacity, k, y, dim, &mut h);
+                out.push(self.variance(y, &mut h, k).0);
             }
         }
         out
@@ -103,134 +102,126 @@ impl Covariance {
     /// before its own update) to `variances`.
     pub fn observe(&mut self, mut rows: &[f64], variances: &mut Vec<f64>) {
         let dim = self.dim();
-        let mut u = vec![0.0; BLOCK.min(rows.len() / dim) * dim];
-        let mut m = vec![0.0; BLOCK.min(rows.len() / dim) * BLOCK];
+        let capacity = self.capacity();
+        let (mut y, mut m) = (Vec::new(), Vec::new());
         while !rows.is_empty() {
-            // Rows up to the next fold share the anchor: project them all,
-            // store their `u`, then take each row's products with the
-            // pending rows before it.
+            // Rows up to the next anchoring share the factor: solve them all,
+            // store their `y`, then take each row's products with the pending
+            // rows before it.
             let base = self.pending_rows();
-            let take = (BLOCK - base).min(rows.len() / dim);
-            let (chunk, rest) = rows.split_at(take * dim);
-            let u = &mut u[..chunk.len()];
-            let m = &mut m[..take * BLOCK];
-            matvec_rows(self.anchor.as_slice(), dim, chunk, u);
-            for (i, line) in self.projected.chunks_exact_mut(BLOCK).enumerate() {
+            let take = (capacity - base).min(rows.len() / dim);
+            y.clear();
+            y.extend_from_slice(&rows[..take * dim]);
+            lower_solve_rows(self.factor.as_slice(), dim, &mut y);
+            for (i, line) in self.solved.chunks_exact_mut(capacity).enumerate() {
                 for (r, value) in line[base..base + take].iter_mut().enumerate() {
-                    *value = u[r * dim + i];
+                    *value = y[r * dim + i];
                 }
             }
-            transposed_matvec_rows(&self.projected, BLOCK, base, chunk, dim, m);
-            let pairs = chunk.chunks_exact(dim).zip(u.chunks_exact(dim));
-            for (r, (phi, u)) in pairs.enumerate() {
-                let h = &mut m[r * BLOCK..(r + 1) * BLOCK];
-                let b = self.variance(phi, u, h, base + r);
+            m.clear();
+            m.resize(take * capacity, 0.0);
+            transposed_matvec_rows(&self.solved, capacity, base, &y, dim, &mut m);
+            let mut used = 0;
+            let rows_with_products = rows
+                .chunks_exact(dim)
+                .zip(y.chunks_exact(dim))
+                .zip(m.chunks_exact_mut(capacity));
+            for ((phi, y), h) in rows_with_products {
+                let (b, norm) = self.variance(y, h, base + used);
                 self.push(phi, h, b);
                 variances.push(b);
+                used += 1;
+                if self.pending_rows() == capacity || norm > CANCELLATION_GUARD * b {
+                    self.reanchor();
+                    break;
+                }
             }
-            if self.pending_rows() == BLOCK {
-                self.fold();
-            }
-            rows = rest;
+            rows = &rows[used * dim..];
         }
     }
 
-    /// `b` for one row given `u = X₀φ` and `m_j = φ · u_j` for the `k`
-    /// pending rows; turns `m` into `h = S⁻¹m` in place.
-    fn variance(&self, phi: &[f64], u: &[f64], h: &mut [f64], k: usize) -> f64 {
-        let b = dot(phi, u) - forward_solve(&self.factor, BLOCK, k, h);
+    /// `(b, |y|²)` for one row given `y = L⁻¹φ` and `m_j = y · y_j` for the
+    /// `k` pending rows; turns `m` into `h = S⁻¹m` in place.
+    fn variance(&self, y: &[f64], h: &mut [f64], k: usize) -> (f64, f64) {
+        let norm = dot(y, y);
+        let b = norm - forward_solve(&self.small, self.capacity(), k, h);
         // A quadratic form of a positive definite matrix; only rounding can
         // take it below zero.
-        b.max(0.0)
+        (b.max(0.0), norm)
     }
 
-    /// Appends a row, whose `u` is already stored, with its `h` and `b`.
+    /// Appends a row, whose `y` is already stored, with its `h` and `b`.
     fn push(&mut self, phi: &[f64], h: &[f64], b: f64) {
         let k = self.pending_rows();
-        let row = &mut self.factor[k * BLOCK..(k + 1) * BLOCK];
+        let capacity = self.capacity();
+        let row = &mut self.small[k * capacity..(k + 1) * capacity];
         row[..k].copy_from_slice(&h[..k]);
         row[k] = (1.0 + b).sqrt();
         self.pending.extend_from_slice(phi);
     }
 
-    /// Folds the pending rows into the anchor and the exact matrix.
-    fn fold(&mut self) {
-        let dim = self.dim();
-        let k = self.pending_rows();
-        // Z = S⁻¹ U on contiguous rows of U, read out of the transposed store.
-        let mut z = vec![0.0; k * dim];
-        for (i, line) in self.projected.chunks_exact(BLOCK).enumerate() {
-            for (j, &value) in line[..k].iter().enumerate() {
-                z[j * dim + i] = value;
-            }
-        }
-        forward_substitution_rows(&self.factor, BLOCK, k, &mut z, dim);
-        // X₀ −= Zᵀ Z and A₀ += Φᵀ Φ on the lower triangles, then mirror X₀.
-        let columns = |values| Strided {
-            values,
+    /// Adds the pending rows to the anchor and factors it again.
+    fn reanchor(&mut self) {
+        let (dim, k) = (self.dim(), self.pending_rows());
+        let rows = Strided {
+            values: &self.pending,
             rows: dim,
             columns: k,
             row_stride: 1,
             column_stride: dim,
         };
-        lower_rank_update(&mut self.anchor, -1.0, columns(&z));
-        lower_rank_update(&mut self.exact, 1.0, columns(&self.pending));
-        mirror_lower(self.anchor.as_mut_slice(), dim);
+        lower_rank_update(&mut self.exact, 1.0, rows);
         self.pending.clear();
-        self.since_anchor += k as u64;
-        if self.since_anchor >= reanchor_interval(dim) {
-            self.reanchor();
+        let mut factor = self.exact.clone();
+        // `exact` is λI plus outer products, positive definite for λ > 0.
+        // Should rounding ever break that, a tiny diagonal shift restores it.
+        let mut shift = 0.0;
+        while !cholesky_in_place(&mut factor) {
+            shift = if shift == 0.0 {
+                1e-12 * self.exact.diagonal().max()
+            } else {
+                shift * 100.0
+            };
+            factor.copy_from(&self.exact);
+            for i in 0..dim {
+                factor[(i, i)] += shift;
+            }
         }
-    }
-
-    /// Recomputes the anchor from the exact matrix, discarding drift.
-    fn reanchor(&mut self) {
-        let mut exact = self.exact.clone();
-        exact.fill_upper_triangle_with_lower_triangle();
-        // `exact` is λI plus outer products, positive definite for λ > 0;
-        // should rounding ever break that, the Woodbury anchor stays.
-        if let Some(cholesky) = exact.cholesky() {
-            self.anchor = cholesky.inverse();
-        }
-        self.since_anchor = 0;
+        self.factor = factor;
     }
 
     /// Checks that deserialised parts fit together, so a crafted state can
     /// never make later calls panic.
     pub(crate) fn check(&self, dim: usize) -> Result<()> {
+        let capacity = pending_capacity(dim);
         let square = |m: &DMatrix<f64>| m.nrows() == dim && m.ncols() == dim;
-        if !square(&self.anchor) || !square(&self.exact) {
+        if !square(&self.exact) || !square(&self.factor) {
             return Err(Error::InvalidState(format!(
                 "covariance matrices are not {dim}x{dim}"
             )));
         }
         let rows = self.pending.len();
         if !rows.is_multiple_of(dim)
-            || rows >= BLOCK * dim
-            || self.projected.len() != dim * BLOCK
-            || self.factor.len() != BLOCK * BLOCK
+            || rows >= capacity * dim
+            || self.solved.len() != dim * capacity
+            || self.small.len() != capacity * capacity
         {
             return Err(Error::InvalidState(
                 "covariance has malformed pending rows".into(),
             ));
         }
-        if self.since_anchor >= reanchor_interval(dim) {
-            return Err(Error::InvalidState(
-                "covariance is past its re-anchoring point".into(),
-            ));
-        }
-        let k = rows / dim;
         let finite = [
-            self.anchor.as_slice(),
             self.exact.as_slice(),
+            self.factor.as_slice(),
             &self.pending,
-            &self.projected,
-            &self.factor,
+            &self.solved,
+            &self.small,
         ]
         .iter()
         .all(|part| part.iter().all(|v| v.is_finite()));
-        let pivots = (0..k).all(|i| self.factor[i * BLOCK + i] >= 1.0);
-        if !finite || !pivots {
+        let factor_ok = (0..dim).all(|i| self.factor[(i, i)] > 0.0);
+        let small_ok = (0..rows / dim).all(|i| self.small[i * capacity + i] >= 1.0);
+        if !finite || !factor_ok || !small_ok {
             return Err(Error::InvalidState(
                 "covariance has non-finite entries or bad pivots".into(),
             ));
@@ -285,17 +276,29 @@ mod tests {
     }
 
     #[test]
-    fn reanchoring_keeps_the_exact_matrix_and_inverse_consistent() {
+    fn a_full_block_is_anchored_exactly() {
         let dim = 3;
-        let count = reanchor_interval(dim) as usize + 10;
+        let count = pending_capacity(dim) + 10;
         let rows = pseudo_random_rows(count, dim, 11);
         let mut cov = Covariance::new(dim, 1.0);
         cov.observe(&rows, &mut Vec::new());
-        assert_eq!(cov.since_anchor, 0);
         assert_eq!(cov.pending_rows(), 10);
         let probe = [0.3, -0.2, 0.9];
         let want = exact_variance(&rows, dim, 1.0, &probe);
         let b = cov.variances(&probe)[0];
-        assert!((b - want).abs() <= 1e-9 * want, "{b} vs {want}");
+        assert!((b - want).abs() <= 1e-12 * want, "{b} vs {want}");
+    }
+
+    #[test]
+    fn repeating_a_large_row_closes_the_block_early() {
+        // With a tiny ridge, |y|² starts ~1e12 times b after one repeat.
+        let mut cov = Covariance::new(2, 1e-9);
+        let mut got = Vec::new();
+        cov.observe(&[30.0, 40.0, 30.0, 40.0, 30.0, 40.0], &mut got);
+        assert!(cov.pending_rows() < 3);
+        for (i, b) in got.iter().enumerate().skip(1) {
+            let want = 2500.0 / (1e-9 + 2500.0 * i as f64);
+            assert!((b - want).abs() <= 1e-6 * want, "row {i}: {b} vs {want}");
+        }
     }
 }

@@ -45,6 +45,9 @@ fn dot_inline(a: &[f64], b: &[f64]) -> f64 {
     reduce(acc) + tail
 }
 
+/// Rows processed together by the multi-row kernels.
+const ROW_TILE: usize = 8;
+
 /// Solves `S h = m` in place for the leading `k×k` block of the row-major
 /// lower-triangular `s` (row stride `stride`), returning `|h|²`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma"))]
@@ -58,176 +61,103 @@ pub fn forward_solve(s: &[f64], stride: usize, k: usize, h: &mut [f64]) -> f64 {
     norm
 }
 
-/// Solves `S Z = U` in place for `k` contiguous rows of length `n` (`S` the
-/// leading `k×k` block of the row-major lower-triangular `s`).
-#[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma"))]
-pub fn forward_substitution_rows(s: &[f64], stride: usize, k: usize, rows: &mut [f64], n: usize) {
-    for i in 0..k {
-        let (solved, rest) = rows.split_at_mut(i * n);
-        let target = &mut rest[..n];
-        for (j, source) in solved.chunks_exact(n).enumerate() {
-            let scale = -s[i * stride + j];
-            for (t, v) in target.iter_mut().zip(source) {
-                *t = scale.mul_add(*v, *t);
-            }
-        }
-        let pivot = s[i * stride + i];
-        target.iter_mut().for_each(|v| *v /= pivot);
-    }
-}
-
-/// Copies the lower triangle of the `n×n` column-major `x` onto its upper
-/// triangle, in 8×8 tiles to keep the strided writes in cache.
-pub fn mirror_lower(x: &mut [f64], n: usize) {
-    const T: usize = 8;
-    for jb in (0..n).step_by(T) {
-        for ib in (jb..n).step_by(T) {
-            for j in jb..(jb + T).min(n) {
-                for i in ib.max(j + 1)..(ib + T).min(n) {
-                    x[i * n + j] = x[j * n + i];
-                }
-            }
-        }
-    }
-}
-
-/// Output columns and rows of one register tile of [`matvec_rows`].
-const TILE_COLUMNS: usize = 32;
-const TILE_ROWS: usize = 4;
-
-/// `outs[r] = X · rows[r]` for each row-major row, `X` a full `n×n`
-/// column-major matrix.
+/// Solves `L y = v` in place for each row-major row `v` of `rows`, with `L`
+/// lower triangular, `n×n` column-major (only its lower triangle is read).
 ///
-/// Every output entry is one chain of fused multiply-adds over the columns
-/// of `X` in order, starting from zero, whichever loop computes it, so a
-/// row's result is the same however many rows share the call. A few rows
-/// stream whole columns (four at a time); more rows work in register tiles
-/// of 4 rows × 32 outputs over a packed strip of `X`.
+/// Column-oriented substitution: column `j` of `L` is applied to every row
+/// while it is in cache, four columns per pass. Each entry's updates happen
+/// in the same order however many rows share the call, so a row's result
+/// never depends on the batch it came in.
 #[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma"))]
-pub fn matvec_rows(x: &[f64], n: usize, rows: &[f64], outs: &mut [f64]) {
-    let count = rows.len() / n;
-    if count < TILE_ROWS {
-        for (row, out) in rows.chunks_exact(n).zip(outs.chunks_exact_mut(n)) {
-            matvec_streaming(x, n, row, out);
-        }
-        return;
-    }
-    let mut strip = vec![0.0; n * TILE_COLUMNS];
-    for c in (0..n).step_by(TILE_COLUMNS) {
-        let width = TILE_COLUMNS.min(n - c);
-        for k in 0..n {
-            strip[k * TILE_COLUMNS..k * TILE_COLUMNS + width]
-                .copy_from_slice(&x[k * n + c..k * n + c + width]);
-        }
-        let mut r0 = 0;
-        while r0 + TILE_ROWS <= count {
-            let tile_rows = &rows[r0 * n..(r0 + TILE_ROWS) * n];
-            let mut acc = [[0.0f64; TILE_COLUMNS]; TILE_ROWS];
-            tile(&strip, n, tile_rows, &mut acc);
-            for (r, acc) in acc.iter().enumerate() {
-                outs[(r0 + r) * n + c..(r0 + r) * n + c + width].copy_from_slice(&acc[..width]);
-            }
-            r0 += TILE_ROWS;
-        }
-        for r in r0..count {
-            let mut acc = [0.0f64; TILE_COLUMNS];
-            for k in 0..n {
-                let scale = rows[r * n + k];
-                let line = &strip[k * TILE_COLUMNS..(k + 1) * TILE_COLUMNS];
-                for j in 0..TILE_COLUMNS {
-                    acc[j] = scale.mul_add(line[j], acc[j]);
-                }
-            }
-            outs[r * n + c..r * n + c + width].copy_from_slice(&acc[..width]);
-        }
+pub fn lower_solve_rows(l: &[f64], n: usize, rows: &mut [f64]) {
+    // Eight rows at a time stay in L1 while the columns of `L` stream past.
+    for tile in rows.chunks_mut(ROW_TILE * n) {
+        lower_solve_tile(l, n, tile);
     }
 }
 
-/// One register tile: `acc[r][j] = Σ_k rows[r][k] · strip[k][j]`, each sum a
-/// fused multiply-add chain over `k` in order.
 #[inline(always)]
-fn tile(strip: &[f64], n: usize, rows: &[f64], acc: &mut [[f64; TILE_COLUMNS]; TILE_ROWS]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: avx512f is available, and `tile_avx512` checks the lengths.
-        unsafe { avx512::tile(strip, n, rows, acc) };
-        return;
-    }
-    for k in 0..n {
-        let line = &strip[k * TILE_COLUMNS..(k + 1) * TILE_COLUMNS];
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let scale = rows[r * n + k];
-            for j in 0..TILE_COLUMNS {
-                acc[j] = scale.mul_add(line[j], acc[j]);
+fn lower_solve_tile(l: &[f64], n: usize, rows: &mut [f64]) {
+    let mut j = 0;
+    while j < n {
+        let width = 4.min(n - j);
+        let start = j + width;
+        let diagonal: [f64; 4] = std::array::from_fn(|q| {
+            if q < width {
+                1.0 / l[(j + q) * n + j + q]
+            } else {
+                0.0
             }
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use std::arch::x86_64::{
-        __m512d, _mm512_fmadd_pd, _mm512_loadu_pd, _mm512_set1_pd, _mm512_setzero_pd,
-        _mm512_storeu_pd,
-    };
-
-    use super::{TILE_COLUMNS, TILE_ROWS};
-
-    /// [`super::tile`] with the 16 sums held in AVX-512 registers; the same
-    /// fused multiply-adds in the same order as the portable loop.
-    #[target_feature(enable = "avx512f")]
-    pub(super) fn tile(
-        strip: &[f64],
-        n: usize,
-        rows: &[f64],
-        acc: &mut [[f64; TILE_COLUMNS]; TILE_ROWS],
-    ) {
-        assert!(strip.len() >= n * TILE_COLUMNS && rows.len() >= n * TILE_ROWS);
-        let mut sums = [[_mm512_setzero_pd(); 4]; TILE_ROWS];
-        for k in 0..n {
-            let base = strip[k * TILE_COLUMNS..].as_ptr();
-            // SAFETY: `strip` holds at least (k + 1) · 32 values (asserted).
-            let line: [__m512d; 4] =
-                std::array::from_fn(|q| unsafe { _mm512_loadu_pd(base.add(8 * q)) });
-            for (r, sums) in sums.iter_mut().enumerate() {
-                let scale = _mm512_set1_pd(rows[r * n + k]);
-                for q in 0..4 {
-                    sums[q] = _mm512_fmadd_pd(scale, line[q], sums[q]);
+        });
+        for y in rows.chunks_exact_mut(n) {
+            // Resolve the quad's own entries in column order.
+            for q in 0..width {
+                for p in 0..q {
+                    y[j + q] = (-y[j + p]).mul_add(l[(j + p) * n + j + q], y[j + q]);
+                }
+                y[j + q] *= diagonal[q];
+            }
+            let (head, tail) = y.split_at_mut(start);
+            if width == 4 {
+                let s = [-head[j], -head[j + 1], -head[j + 2], -head[j + 3]];
+                let c0 = &l[j * n + start..(j + 1) * n];
+                let c1 = &l[(j + 1) * n + start..(j + 2) * n];
+                let c2 = &l[(j + 2) * n + start..(j + 3) * n];
+                let c3 = &l[(j + 3) * n + start..(j + 4) * n];
+                for ((((t, a), b), c), d) in tail.iter_mut().zip(c0).zip(c1).zip(c2).zip(c3) {
+                    let mut v = *t;
+                    v = s[0].mul_add(*a, v);
+                    v = s[1].mul_add(*b, v);
+                    v = s[2].mul_add(*c, v);
+                    v = s[3].mul_add(*d, v);
+                    *t = v;
                 }
             }
         }
-        for (sums, acc) in sums.iter().zip(acc.iter_mut()) {
-            for q in 0..4 {
-                // SAFETY: each `acc` row holds 32 values.
-                unsafe { _mm512_storeu_pd(acc[8 * q..].as_mut_ptr(), sums[q]) };
-            }
-        }
+        j = start;
     }
 }
 
-/// `out = X · v`, streaming the columns of `X` eight at a time.
-#[inline(always)]
-fn matvec_streaming(x: &[f64], n: usize, v: &[f64], out: &mut [f64]) {
-    const GROUP: usize = 8;
-    out.fill(0.0);
-    let mut k = 0;
-    while k + GROUP <= n {
-        let columns: [&[f64]; GROUP] = std::array::from_fn(|q| &x[(k + q) * n..(k + q + 1) * n]);
-        let scales: [f64; GROUP] = std::array::from_fn(|q| v[k + q]);
-        for (i, o) in out.iter_mut().enumerate() {
-            let mut acc = *o;
-            for q in 0..GROUP {
-                acc = scales[q].mul_add(columns[q][i], acc);
+/// Factors the symmetric positive definite `n×n` column-major `a` (lower
+/// triangle read) into its lower Cholesky factor, in place; returns false if
+/// a pivot is not positive. Blocked: the trailing updates are matrix
+/// products.
+pub fn cholesky_in_place(a: &mut nalgebra::DMatrix<f64>) -> bool {
+    const NB: usize = 32;
+    let n = a.nrows();
+    for k0 in (0..n).step_by(NB) {
+        let kb = NB.min(n - k0);
+        // Unblocked right-looking factorisation of the diagonal block and the
+        // panel below it (columns k0..k0 + kb, rows k0..n).
+        for j in k0..k0 + kb {
+            let pivot = a[(j, j)];
+            if !(pivot > 0.0 && pivot.is_finite()) {
+                return false;
             }
-            *o = acc;
+            let root = pivot.sqrt();
+            let (left, right) = a.as_mut_slice().split_at_mut((j + 1) * n);
+            let column = &mut left[j * n..];
+            column[j] = root;
+            column[j + 1..].iter_mut().for_each(|v| *v /= root);
+            for c in j + 1..k0 + kb {
+                let target = &mut right[(c - j - 1) * n + c..(c - j) * n];
+                axpy(-column[c], &column[c..], target);
+            }
         }
-        k += GROUP;
-    }
-    for k in k..n {
-        for (o, a) in out.iter_mut().zip(&x[k * n..(k + 1) * n]) {
-            *o = v[k].mul_add(*a, *o);
+        // Trailing update: A22 -= P Pᵀ (lower triangle), P the panel below.
+        let rest = n - k0 - kb;
+        if rest > 0 {
+            let panel = a.view((k0 + kb, k0), (rest, kb)).into_owned();
+            for c0 in (0..rest).step_by(NB) {
+                let w = NB.min(rest - c0);
+                let left = panel.rows(c0, rest - c0);
+                let right = panel.rows(c0, w).transpose();
+                a.view_mut((k0 + kb + c0, k0 + kb + c0), (rest - c0, w))
+                    .gemm(-1.0, &left, &right, 1.0);
+            }
         }
     }
+    true
 }
 
 /// `outs[r][..base + r] = Σ_i rows[r][i] · t[i·stride..i·stride + base + r]`
@@ -245,17 +175,23 @@ pub fn transposed_matvec_rows(
     outs: &mut [f64],
 ) {
     outs.fill(0.0);
-    for i in 0..n {
-        let line = &t[i * stride..(i + 1) * stride];
-        for (r, (row, out)) in rows
-            .chunks_exact(n)
-            .zip(outs.chunks_exact_mut(stride))
-            .enumerate()
-        {
-            let scale = row[i];
-            let width = base + r;
-            for (o, v) in out[..width].iter_mut().zip(&line[..width]) {
-                *o = v.mul_add(scale, *o);
+    // Eight rows at a time keep their outputs in L1 while `t` streams past.
+    let row_tiles = rows
+        .chunks(ROW_TILE * n)
+        .zip(outs.chunks_mut(ROW_TILE * stride));
+    for (tile, (tile_rows, tile_outs)) in row_tiles.enumerate() {
+        for i in 0..n {
+            let line = &t[i * stride..(i + 1) * stride];
+            for (r, (row, out)) in tile_rows
+                .chunks_exact(n)
+                .zip(tile_outs.chunks_exact_mut(stride))
+                .enumerate()
+            {
+                let scale = row[i];
+                let width = base + tile * ROW_TILE + r;
+                for (o, v) in out[..width].iter_mut().zip(&line[..width]) {
+                    *o = v.mul_add(scale, *o);
+                }
             }
         }
     }
@@ -333,27 +269,51 @@ mod tests {
         }
     }
 
-    #[test]
-    fn matvec_rows_is_the_same_for_one_row_or_many() {
-        for n in [23, 70] {
-            matvec_rows_case(n);
-        }
+    fn spd(n: usize) -> nalgebra::DMatrix<f64> {
+        let m =
+            nalgebra::DMatrix::from_fn(n, n, |i, j| ((i * 31 + j * 17) % 13) as f64 / 13.0 - 0.4);
+        &m * m.transpose() + nalgebra::DMatrix::identity(n, n)
     }
 
-    fn matvec_rows_case(n: usize) {
-        let x: Vec<f64> = (0..n * n)
-            .map(|i| ((i * 37) % 101) as f64 / 101.0 - 0.4)
-            .collect();
-        let rows: Vec<f64> = (0..9 * n).map(|i| ((i * 13) % 17) as f64 / 17.0).collect();
-        let mut together = vec![0.0; 9 * n];
-        matvec_rows(&x, n, &rows, &mut together);
-        for r in 0..9 {
-            let mut alone = vec![0.0; n];
-            matvec_rows(&x, n, &rows[r * n..(r + 1) * n], &mut alone);
-            assert_eq!(alone, together[r * n..(r + 1) * n]);
-            for (i, got) in alone.iter().enumerate() {
-                let want: f64 = (0..n).map(|j| x[j * n + i] * rows[r * n + j]).sum();
-                assert!((got - want).abs() < 1e-12);
+    #[test]
+    fn blocked_cholesky_matches_nalgebra() {
+        for n in [1, 3, 64, 65, 150] {
+            let a = spd(n);
+            let mut ours = a.clone();
+            assert!(cholesky_in_place(&mut ours));
+            let theirs = a.cholesky().unwrap().unpack();
+            for j in 0..n {
+                for i in j..n {
+                    assert!(
+                        (ours[(i, j)] - theirs[(i, j)]).abs() < 1e-10,
+                        "n {n} ({i}, {j})"
+                    );
+                }
+            }
+        }
+        let mut singular = nalgebra::DMatrix::zeros(3, 3);
+        assert!(!cholesky_in_place(&mut singular));
+    }
+
+    #[test]
+    fn lower_solve_is_the_same_for_one_row_or_many() {
+        for n in [1, 4, 7, 23] {
+            let mut l = spd(n);
+            assert!(cholesky_in_place(&mut l));
+            let rows: Vec<f64> = (0..3 * n)
+                .map(|i| ((i * 13) % 17) as f64 / 17.0 - 0.5)
+                .collect();
+            let mut together = rows.clone();
+            lower_solve_rows(l.as_slice(), n, &mut together);
+            for r in 0..3 {
+                let mut alone = rows[r * n..(r + 1) * n].to_vec();
+                lower_solve_rows(l.as_slice(), n, &mut alone);
+                assert_eq!(alone, together[r * n..(r + 1) * n]);
+                let lower = l.lower_triangle();
+                let back = &lower * nalgebra::DVector::from_column_slice(&alone);
+                for i in 0..n {
+                    assert!((back[i] - rows[r * n + i]).abs() < 1e-12);
+                }
             }
         }
     }

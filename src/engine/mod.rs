@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-pub use covariance::{reanchor_interval, Covariance, BLOCK};
+pub use covariance::{pending_capacity, Covariance, CANCELLATION_GUARD};
 pub use moments::RunningMoments;
 pub use stream::NormalStream;
 

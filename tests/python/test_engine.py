@@ -85,7 +85,8 @@ def test_episode_scope_restarts_from_ridge_after_an_episode_end():
     assert bonus.observe(phi, [7]).variance[0] < first
     assert bonus.observe(phi, [8]).variance[0] == first  # another env is independent
     bonus.end_episodes([7])
-    assert bonus.observe(phi, [7]).variance[0] == first == 0.5
+    assert bonus.observe(phi, [7]).variance[0] == first
+    assert first == pytest.approx(0.5, rel=1e-15)
 
 
 def test_thompson_draws_are_standard_normal_and_reproducible():
@@ -280,3 +281,23 @@ def test_accuracy_against_an_exact_solve(d, n):
             exact = np.array([Oracle(d).variance(a, p) for p in probes])
             got = bonus.query(probes).variance
             assert np.max(np.abs(got - exact) / exact) <= 1e-6, seen
+
+
+def test_accuracy_holds_for_an_ill_conditioned_design():
+    """Embeddings near a 4-dimensional subspace with a small ridge: A's condition
+    number passes 1e6 (beyond that the explicitly summed oracle itself is no
+    longer exact to 1e-6)."""
+    rng = np.random.default_rng(9)
+    d, n = 32, 200_000
+    basis = np.linalg.qr(rng.standard_normal((d, 4)))[0]
+    bonus = litee.Bonus(d, ridge=1e-3)
+    a = 1e-3 * np.eye(d)
+    for _ in range(n // 10_000):
+        rows = rng.standard_normal((10_000, 4)) @ basis.T + 1e-3 * rng.standard_normal((10_000, d))
+        bonus.observe(rows)
+        a += rows.T @ rows
+    assert np.linalg.cond(a) > 1e6
+    probes = np.vstack([rng.standard_normal((4, 4)) @ basis.T, rng.standard_normal((4, d))])
+    exact = np.array([Oracle(d).variance(a, p) for p in probes])
+    got = bonus.query(probes).variance
+    assert np.max(np.abs(got - exact) / exact) <= 1e-6
