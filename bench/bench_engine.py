@@ -59,7 +59,7 @@ class Listing1:
     def observe(self, rows):
         for emb in torch.as_tensor(rows, dtype=torch.float32):
             cov_inverse = torch.inverse(self.cov)
-            bonus = torch.matmul(emb.T, torch.matmul(cov_inverse, emb))
+            bonus = torch.dot(emb, torch.mv(cov_inverse, emb))
             float(np.sqrt(bonus.item()))
             self.cov += torch.outer(emb, emb)
 

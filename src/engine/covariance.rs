@@ -40,6 +40,18 @@ pub fn pending_capacity(dim: usize) -> usize {
     dim.div_ceil(2).next_multiple_of(16).clamp(16, 256)
 }
 
+/// `b` of each row against `A = λI`, exactly as a fresh [`Covariance`]
+/// computes it, without making one.
+pub fn prior_variances(rows: &[f64], dim: usize, ridge: f64) -> Vec<f64> {
+    let scale = 1.0 / ridge.sqrt();
+    rows.chunks_exact(dim)
+        .map(|phi| {
+            let y: Vec<f64> = phi.iter().map(|v| v * scale).collect();
+            dot(&y, &y)
+        })
+        .collect()
+}
+
 /// The state of one design matrix.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Covariance {
@@ -300,5 +312,12 @@ mod tests {
             let want = 2500.0 / (1e-9 + 2500.0 * i as f64);
             assert!((b - want).abs() <= 1e-6 * want, "row {i}: {b} vs {want}");
         }
+    }
+
+    #[test]
+    fn prior_variances_match_a_fresh_matrix() {
+        let rows = pseudo_random_rows(20, 7, 5);
+        let fresh = Covariance::new(7, 0.3).variances(&rows);
+        assert_eq!(prior_variances(&rows, 7, 0.3), fresh);
     }
 }

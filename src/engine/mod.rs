@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-pub use covariance::{pending_capacity, Covariance, CANCELLATION_GUARD};
+pub use covariance::{pending_capacity, prior_variances, Covariance, CANCELLATION_GUARD};
 pub use moments::RunningMoments;
 pub use stream::NormalStream;
 
@@ -70,7 +70,7 @@ pub struct Engine {
     pub(crate) observe_stream: NormalStream,
     pub(crate) query_stream: NormalStream,
     pub(crate) rows: u64,
-    pub(crate) last: [f64; 3],
+    pub(crate) last: LastBatch,
 }
 
 impl Engine {
@@ -87,7 +87,7 @@ impl Engine {
             observe_stream: NormalStream::new(config.seed, OBSERVE_STREAM),
             query_stream: NormalStream::new(config.seed, QUERY_STREAM),
             rows: 0,
-            last: [0.0; 3],
+            last: LastBatch::default(),
             config,
         })
     }
@@ -102,8 +102,7 @@ impl Engine {
     /// scope and checked but unused in `run` scope. On error nothing changes.
     pub fn observe(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
         let count = self.check_batch(rows, env_ids)?;
-        let dim = self.config.dim;
-        let ridge = self.config.ridge;
+        let (dim, ridge) = (self.config.dim, self.config.ridge);
         let variance = match &mut self.matrices {
             Matrices::Run(cov) => {
                 let mut variance = Vec::with_capacity(count);
@@ -111,35 +110,21 @@ impl Engine {
                 variance
             }
             Matrices::Episode(envs) => {
-                let ids = env_ids.unwrap_or_default();
-                let mut variance = vec![0.0; count];
-                for (id, members) in group_rows(ids) {
+                by_env(rows, dim, env_ids.unwrap_or_default(), |id, env_rows| {
                     let cov = envs
                         .entry(id)
                         .or_insert_with(|| Covariance::new(dim, ridge));
-                    let gathered: Vec<f64> = members
-                        .iter()
-                        .flat_map(|&i| rows[i * dim..(i + 1) * dim].iter().copied())
-                        .collect();
-                    let mut got = Vec::with_capacity(members.len());
-                    cov.observe(&gathered, &mut got);
-                    for (&i, b) in members.iter().zip(got) {
-                        variance[i] = b;
-                    }
-                }
-                variance
+                    let mut variance = Vec::with_capacity(env_rows.len() / dim);
+                    cov.observe(env_rows, &mut variance);
+                    variance
+                })
             }
         };
         let bonus = self.raw_bonuses(&variance, Stream::Observe);
         self.moments.update(&bonus);
         let reward = self.rewards(&bonus);
         self.rows += count as u64;
-        let n = count as f64;
-        self.last = [
-            bonus.iter().sum::<f64>() / n,
-            bonus.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-            reward.iter().sum::<f64>() / n,
-        ];
+        self.last = LastBatch::of(&bonus, &reward);
         Ok(Bonuses {
             variance,
             bonus,
@@ -150,31 +135,19 @@ impl Engine {
     /// Computes the batch's bonuses against the current state, each row on
     /// its own, and changes nothing but the separate query stream of `ts`.
     pub fn query(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
-        let count = self.check_batch(rows, env_ids)?;
-        let dim = self.config.dim;
+        self.check_batch(rows, env_ids)?;
+        let (dim, ridge) = (self.config.dim, self.config.ridge);
         let variance = match &self.matrices {
             Matrices::Run(cov) => cov.variances(rows),
-            Matrices::Episode(envs) => {
-                let ids = env_ids.unwrap_or_default();
-                let mut variance = vec![0.0; count];
-                for (id, members) in group_rows(ids) {
-                    let gathered: Vec<f64> = members
-                        .iter()
-                        .flat_map(|&i| rows[i * dim..(i + 1) * dim].iter().copied())
-                        .collect();
-                    let got = match envs.get(&id) {
-                        Some(cov) => cov.variances(&gathered),
-                        None => gathered
-                            .chunks(dim)
-                            .map(|r| r.iter().map(|v| v * v).sum::<f64>() / self.config.ridge)
-                            .collect(),
-                    };
-                    for (&i, b) in members.iter().zip(got) {
-                        variance[i] = b;
-                    }
-                }
-                variance
-            }
+            Matrices::Episode(envs) => by_env(
+                rows,
+                dim,
+                env_ids.unwrap_or_default(),
+                |id, env_rows| match envs.get(&id) {
+                    Some(cov) => cov.variances(env_rows),
+                    None => prior_variances(env_rows, dim, ridge),
+                },
+            ),
         };
         let bonus = self.raw_bonuses(&variance, Stream::Query);
         let reward = self.rewards(&bonus);
@@ -204,9 +177,9 @@ impl Engine {
                 Matrices::Episode(envs) => envs.len(),
             },
             bonus_std: self.moments.std(),
-            last_mean_bonus: self.last[0],
-            last_max_bonus: self.last[1],
-            last_mean_reward: self.last[2],
+            last_mean_bonus: self.last.mean_bonus,
+            last_max_bonus: self.last.max_bonus,
+            last_mean_reward: self.last.mean_reward,
         }
     }
 
@@ -279,6 +252,46 @@ impl Engine {
 enum Stream {
     Observe,
     Query,
+}
+
+/// Figures of the last observed batch, for [`Stats`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub(crate) struct LastBatch {
+    mean_bonus: f64,
+    max_bonus: f64,
+    mean_reward: f64,
+}
+
+impl LastBatch {
+    fn of(bonus: &[f64], reward: &[f64]) -> Self {
+        let n = bonus.len() as f64;
+        LastBatch {
+            mean_bonus: bonus.iter().sum::<f64>() / n,
+            max_bonus: bonus.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            mean_reward: reward.iter().sum::<f64>() / n,
+        }
+    }
+}
+
+/// Runs `per_env` on each env's rows, gathered in row order, and puts each
+/// returned per-row value back at its row's place.
+fn by_env(
+    rows: &[f64],
+    dim: usize,
+    ids: &[u64],
+    mut per_env: impl FnMut(u64, &[f64]) -> Vec<f64>,
+) -> Vec<f64> {
+    let mut out = vec![0.0; ids.len()];
+    for (id, members) in group_rows(ids) {
+        let gathered: Vec<f64> = members
+            .iter()
+            .flat_map(|&i| rows[i * dim..(i + 1) * dim].iter().copied())
+            .collect();
+        for (&i, value) in members.iter().zip(per_env(id, &gathered)) {
+            out[i] = value;
+        }
+    }
+    out
 }
 
 /// Row indices per env id, each list in row order.
