@@ -64,15 +64,157 @@ pub fn forward_solve(s: &[f64], stride: usize, k: usize, h: &mut [f64]) -> f64 {
 /// Solves `L y = v` in place for each row-major row `v` of `rows`, with `L`
 /// lower triangular, `n×n` column-major (only its lower triangle is read).
 ///
-/// Column-oriented substitution: column `j` of `L` is applied to every row
-/// while it is in cache, four columns per pass. Each entry's updates happen
-/// in the same order however many rows share the call, so a row's result
-/// never depends on the batch it came in.
+/// Every entry `y_i` is `v_i` updated by `fma(−y_k, L_ik, ·)` for `k = 0..i`
+/// in order, then multiplied by `1 / L_ii`, whichever loop computes it, so a
+/// row's result never depends on the batch it came in. A few rows are
+/// solved column by column; more rows go 32 entries at a time, four rows per
+/// register tile, over a packed strip of `L`.
 #[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma"))]
 pub fn lower_solve_rows(l: &[f64], n: usize, rows: &mut [f64]) {
-    // Eight rows at a time stay in L1 while the columns of `L` stream past.
-    for tile in rows.chunks_mut(ROW_TILE * n) {
-        lower_solve_tile(l, n, tile);
+    if rows.len() < TILE_ROWS * n {
+        for tile in rows.chunks_mut(ROW_TILE * n) {
+            lower_solve_tile(l, n, tile);
+        }
+        return;
+    }
+    let mut strip = vec![0.0; n * STRIP];
+    for c in (0..n).step_by(STRIP) {
+        let width = STRIP.min(n - c);
+        for k in 0..c + width {
+            strip[k * STRIP..k * STRIP + width].copy_from_slice(&l[k * n + c..k * n + c + width]);
+        }
+        let inverse: [f64; STRIP] = std::array::from_fn(|j| {
+            if j < width {
+                1.0 / l[(c + j) * n + c + j]
+            } else {
+                0.0
+            }
+        });
+        for group in rows.chunks_mut(TILE_ROWS * n) {
+            let count = group.len() / n;
+            let mut acc = [[0.0f64; STRIP]; TILE_ROWS];
+            for (r, acc) in acc.iter_mut().take(count).enumerate() {
+                acc[..width].copy_from_slice(&group[r * n + c..r * n + c + width]);
+            }
+            // Updates from the entries already solved (k < c).
+            if count == TILE_ROWS {
+                strip_update::<true>(&strip, STRIP, c, group, n, &mut acc);
+            } else {
+                for (r, acc) in acc.iter_mut().take(count).enumerate() {
+                    for k in 0..c {
+                        let scale = -group[r * n + k];
+                        let line = &strip[k * STRIP..(k + 1) * STRIP];
+                        for j in 0..STRIP {
+                            acc[j] = scale.mul_add(line[j], acc[j]);
+                        }
+                    }
+                }
+            }
+            // The strip's own triangle, entry by entry; the rows interleave so
+            // their dependency chains overlap.
+            for q in 0..width {
+                let line = &strip[(c + q) * STRIP..(c + q + 1) * STRIP];
+                for acc in acc.iter_mut().take(count) {
+                    let solved = acc[q] * inverse[q];
+                    acc[q] = solved;
+                    for j in q + 1..width {
+                        acc[j] = (-solved).mul_add(line[j], acc[j]);
+                    }
+                }
+            }
+            for (r, acc) in acc.iter().take(count).enumerate() {
+                group[r * n + c..r * n + c + width].copy_from_slice(&acc[..width]);
+            }
+        }
+    }
+}
+
+/// Entries of `L y = v` solved 32 at a time by [`lower_solve_rows`].
+const STRIP: usize = 32;
+
+/// Rows per register tile of [`lower_solve_rows`].
+const TILE_ROWS: usize = 4;
+
+/// `acc[r][j] = fma(±y_r[k], line_k[j], acc[r][j])` for `k = 0..count` in
+/// order, for four rows `y_r` of length `n`, where `line_k` is the 32 values
+/// at `strip[k · line_stride..]` (the sign is minus when `SUBTRACT`).
+#[inline(always)]
+fn strip_update<const SUBTRACT: bool>(
+    strip: &[f64],
+    line_stride: usize,
+    count: usize,
+    rows: &[f64],
+    n: usize,
+    acc: &mut [[f64; STRIP]; TILE_ROWS],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: avx512f is available; the function checks the lengths.
+        unsafe { avx512::strip_update::<SUBTRACT>(strip, line_stride, count, rows, n, acc) };
+        return;
+    }
+    for k in 0..count {
+        let line = &strip[k * line_stride..k * line_stride + STRIP];
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let scale = if SUBTRACT {
+                -rows[r * n + k]
+            } else {
+                rows[r * n + k]
+            };
+            for j in 0..STRIP {
+                acc[j] = scale.mul_add(line[j], acc[j]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::{
+        __m512d, _mm512_fmadd_pd, _mm512_fnmadd_pd, _mm512_loadu_pd, _mm512_set1_pd,
+        _mm512_storeu_pd,
+    };
+
+    use super::{STRIP, TILE_ROWS};
+
+    /// [`super::strip_update`] with the 16 running sums in AVX-512 registers.
+    /// `fmadd`/`fnmadd` round once, exactly as the portable `fma(±y, l, acc)`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn strip_update<const SUBTRACT: bool>(
+        strip: &[f64],
+        line_stride: usize,
+        count: usize,
+        rows: &[f64],
+        n: usize,
+        acc: &mut [[f64; STRIP]; TILE_ROWS],
+    ) {
+        assert!(count <= n && rows.len() >= TILE_ROWS * n);
+        assert!(count == 0 || strip.len() >= (count - 1) * line_stride + STRIP);
+        // SAFETY (all loads and stores below): `acc` rows hold 32 values and
+        // every line read lies inside `strip` (asserted).
+        let mut sums: [[__m512d; 4]; TILE_ROWS] = std::array::from_fn(|r| {
+            std::array::from_fn(|q| unsafe { _mm512_loadu_pd(acc[r][8 * q..].as_ptr()) })
+        });
+        for k in 0..count {
+            let base = strip[k * line_stride..].as_ptr();
+            let line: [__m512d; 4] =
+                std::array::from_fn(|q| unsafe { _mm512_loadu_pd(base.add(8 * q)) });
+            for (r, sums) in sums.iter_mut().enumerate() {
+                let scale = _mm512_set1_pd(rows[r * n + k]);
+                for q in 0..4 {
+                    sums[q] = if SUBTRACT {
+                        _mm512_fnmadd_pd(scale, line[q], sums[q])
+                    } else {
+                        _mm512_fmadd_pd(scale, line[q], sums[q])
+                    };
+                }
+            }
+        }
+        for (sums, acc) in sums.iter().zip(acc.iter_mut()) {
+            for q in 0..4 {
+                unsafe { _mm512_storeu_pd(acc[8 * q..].as_mut_ptr(), sums[q]) };
+            }
+        }
     }
 }
 
@@ -175,22 +317,59 @@ pub fn transposed_matvec_rows(
     outs: &mut [f64],
 ) {
     outs.fill(0.0);
-    // Eight rows at a time keep their outputs in L1 while `t` streams past.
-    let row_tiles = rows
-        .chunks(ROW_TILE * n)
-        .zip(outs.chunks_mut(ROW_TILE * stride));
-    for (tile, (tile_rows, tile_outs)) in row_tiles.enumerate() {
-        for i in 0..n {
-            let line = &t[i * stride..(i + 1) * stride];
-            for (r, (row, out)) in tile_rows
-                .chunks_exact(n)
-                .zip(tile_outs.chunks_exact_mut(stride))
-                .enumerate()
-            {
-                let scale = row[i];
-                let width = base + tile * ROW_TILE + r;
-                for (o, v) in out[..width].iter_mut().zip(&line[..width]) {
+    let count = rows.len() / n;
+    if count < TILE_ROWS {
+        for (r, (row, out)) in rows
+            .chunks_exact(n)
+            .zip(outs.chunks_exact_mut(stride))
+            .enumerate()
+        {
+            let width = base + r;
+            for (i, &scale) in row.iter().enumerate() {
+                for (o, v) in out[..width]
+                    .iter_mut()
+                    .zip(&t[i * stride..i * stride + width])
+                {
                     *o = v.mul_add(scale, *o);
+                }
+            }
+        }
+        return;
+    }
+    // Register tiles of four rows × 32 outputs; rows past the tiles and
+    // column blocks narrower than 32 take the plain loop.
+    for c in (0..base + count - 1).step_by(STRIP) {
+        for (g, group) in rows.chunks(TILE_ROWS * n).enumerate() {
+            let first = g * TILE_ROWS;
+            let rows_here = group.len() / n;
+            if base + first + rows_here - 1 <= c {
+                continue;
+            }
+            let outs_here = &mut outs[first * stride..(first + rows_here) * stride];
+            if rows_here == TILE_ROWS && c + STRIP <= stride {
+                let mut acc = [[0.0f64; STRIP]; TILE_ROWS];
+                strip_update::<false>(&t[c..], stride, n, group, n, &mut acc);
+                for (r, (acc, out)) in acc
+                    .iter()
+                    .zip(outs_here.chunks_exact_mut(stride))
+                    .enumerate()
+                {
+                    let end = (base + first + r).clamp(c, c + STRIP);
+                    out[c..end].copy_from_slice(&acc[..end - c]);
+                }
+            } else {
+                for (r, (row, out)) in group
+                    .chunks_exact(n)
+                    .zip(outs_here.chunks_exact_mut(stride))
+                    .enumerate()
+                {
+                    let end = (base + first + r).clamp(c, c + STRIP);
+                    for (i, &scale) in row.iter().enumerate() {
+                        let line = &t[i * stride + c..i * stride + end];
+                        for (o, v) in out[c..end].iter_mut().zip(line) {
+                            *o = v.mul_add(scale, *o);
+                        }
+                    }
                 }
             }
         }
@@ -297,7 +476,7 @@ mod tests {
 
     #[test]
     fn lower_solve_is_the_same_for_one_row_or_many() {
-        for n in [1, 4, 7, 23] {
+        for n in [1, 4, 7, 23, 70] {
             let mut l = spd(n);
             assert!(cholesky_in_place(&mut l));
             let rows: Vec<f64> = (0..3 * n)
@@ -334,6 +513,20 @@ mod tests {
                 };
                 assert_eq!(outs[r * stride + j], want, "row {r} column {j}");
             }
+        }
+    }
+
+    #[test]
+    fn transposed_matvec_rows_is_the_same_for_one_row_or_many() {
+        let (stride, n, base, count) = (80, 37, 5, 9);
+        let t: Vec<f64> = (0..n * stride).map(|i| ((i * 37) % 101) as f64 / 101.0 - 0.4).collect();
+        let rows: Vec<f64> = (0..count * n).map(|i| ((i * 13) % 17) as f64 / 17.0 - 0.5).collect();
+        let mut together = vec![0.0; count * stride];
+        transposed_matvec_rows(&t, stride, base, &rows, n, &mut together);
+        for r in 0..count {
+            let mut alone = vec![0.0; stride];
+            transposed_matvec_rows(&t, stride, base + r, &rows[r * n..(r + 1) * n], n, &mut alone);
+            assert_eq!(alone, together[r * stride..(r + 1) * stride], "row {r}");
         }
     }
 }
