@@ -1,10 +1,14 @@
 //! Hot loops on plain slices.
 //!
-//! Every sum is taken in one fixed order (16 running partial sums, reduced
-//! pairwise, then the tail), whatever the CPU, so a result never depends on
-//! the instruction set a build dispatches to at run time, nor on how a caller
-//! batched its rows. `mul_add` is a correctly rounded fused multiply-add
-//! everywhere; the wide-vector versions make it a single instruction.
+//! Every sum is taken in one fixed order, whatever the CPU, so a result never
+//! depends on the instruction set a build dispatches to at run time, nor on
+//! how a caller batched its rows: dot products keep 16 running partial sums,
+//! reduced pairwise, then the tail; the matrix kernels give each output one
+//! fused multiply-add chain in index order. Batches of four or more rows go
+//! through register tiles (AVX-512 where the CPU has it), which run the same
+//! chains as the one-row loops and so give the same bits. `mul_add` is a
+//! correctly rounded fused multiply-add everywhere; the wide-vector versions
+//! make it a single instruction.
 
 use multiversion::multiversion;
 
@@ -45,7 +49,7 @@ fn dot_inline(a: &[f64], b: &[f64]) -> f64 {
     reduce(acc) + tail
 }
 
-/// Rows processed together by the multi-row kernels.
+/// Rows the column-by-column solve takes per pass over `L`.
 const ROW_TILE: usize = 8;
 
 /// Solves `S h = m` in place for the leading `k×k` block of the row-major
@@ -519,13 +523,24 @@ mod tests {
     #[test]
     fn transposed_matvec_rows_is_the_same_for_one_row_or_many() {
         let (stride, n, base, count) = (80, 37, 5, 9);
-        let t: Vec<f64> = (0..n * stride).map(|i| ((i * 37) % 101) as f64 / 101.0 - 0.4).collect();
-        let rows: Vec<f64> = (0..count * n).map(|i| ((i * 13) % 17) as f64 / 17.0 - 0.5).collect();
+        let t: Vec<f64> = (0..n * stride)
+            .map(|i| ((i * 37) % 101) as f64 / 101.0 - 0.4)
+            .collect();
+        let rows: Vec<f64> = (0..count * n)
+            .map(|i| ((i * 13) % 17) as f64 / 17.0 - 0.5)
+            .collect();
         let mut together = vec![0.0; count * stride];
         transposed_matvec_rows(&t, stride, base, &rows, n, &mut together);
         for r in 0..count {
             let mut alone = vec![0.0; stride];
-            transposed_matvec_rows(&t, stride, base + r, &rows[r * n..(r + 1) * n], n, &mut alone);
+            transposed_matvec_rows(
+                &t,
+                stride,
+                base + r,
+                &rows[r * n..(r + 1) * n],
+                n,
+                &mut alone,
+            );
             assert_eq!(alone, together[r * stride..(r + 1) * stride], "row {r}");
         }
     }
