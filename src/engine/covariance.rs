@@ -52,6 +52,24 @@ pub fn prior_variances(rows: &[f64], dim: usize, ridge: f64) -> Vec<f64> {
         .collect()
 }
 
+/// Writes row `r` of the row-major `rows` (length `n` each) into column
+/// `base + r` of the row-major `table` (row stride `stride`), in 8×8 blocks
+/// so both sides stay in cache.
+fn store_transposed(rows: &[f64], n: usize, table: &mut [f64], stride: usize, base: usize) {
+    const T: usize = 8;
+    let count = rows.len() / n;
+    for i0 in (0..n).step_by(T) {
+        for r0 in (0..count).step_by(T) {
+            for i in i0..(i0 + T).min(n) {
+                let line = &mut table[i * stride + base..(i + 1) * stride];
+                for r in r0..(r0 + T).min(count) {
+                    line[r] = rows[r * n + i];
+                }
+            }
+        }
+    }
+}
+
 /// The state of one design matrix.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Covariance {
@@ -125,11 +143,7 @@ impl Covariance {
             y.clear();
             y.extend_from_slice(&rows[..take * dim]);
             lower_solve_rows(self.factor.as_slice(), dim, &mut y);
-            for (i, line) in self.solved.chunks_exact_mut(capacity).enumerate() {
-                for (r, value) in line[base..base + take].iter_mut().enumerate() {
-                    *value = y[r * dim + i];
-                }
-            }
+            store_transposed(&y, dim, &mut self.solved, capacity, base);
             m.clear();
             m.resize(take * capacity, 0.0);
             transposed_matvec_rows(&self.solved, capacity, base, &y, dim, &mut m);

@@ -268,6 +268,7 @@ fn lower_solve_tile(l: &[f64], n: usize, rows: &mut [f64]) {
 /// triangle read) into its lower Cholesky factor, in place; returns false if
 /// a pivot is not positive. Blocked: the trailing updates are matrix
 /// products.
+#[multiversion(targets("x86_64+avx512f+avx512vl+fma", "x86_64+avx2+fma"))]
 pub fn cholesky_in_place(a: &mut nalgebra::DMatrix<f64>) -> bool {
     const NB: usize = 32;
     let n = a.nrows();
