@@ -101,19 +101,7 @@ pub fn lower_solve_rows(l: &[f64], n: usize, rows: &mut [f64]) {
                 acc[..width].copy_from_slice(&group[r * n + c..r * n + c + width]);
             }
             // Updates from the entries already solved (k < c).
-            if count == TILE_ROWS {
-                strip_update::<true>(&strip, STRIP, c, group, n, &mut acc);
-            } else {
-                for (r, acc) in acc.iter_mut().take(count).enumerate() {
-                    for k in 0..c {
-                        let scale = -group[r * n + k];
-                        let line = &strip[k * STRIP..(k + 1) * STRIP];
-                        for j in 0..STRIP {
-                            acc[j] = scale.mul_add(line[j], acc[j]);
-                        }
-                    }
-                }
-            }
+            strip_update::<true>(&strip, STRIP, c, group, n, &mut acc);
             // The strip's own triangle, entry by entry; the rows interleave so
             // their dependency chains overlap.
             for q in 0..width {
@@ -140,8 +128,9 @@ const STRIP: usize = 32;
 const TILE_ROWS: usize = 4;
 
 /// `acc[r][j] = fma(±y_r[k], line_k[j], acc[r][j])` for `k = 0..count` in
-/// order, for four rows `y_r` of length `n`, where `line_k` is the 32 values
-/// at `strip[k · line_stride..]` (the sign is minus when `SUBTRACT`).
+/// order, for the (up to four) rows `y_r` of length `n` in `rows`, where
+/// `line_k` is the 32 values at `strip[k · line_stride..]` (the sign is minus
+/// when `SUBTRACT`). Four rows take the register tile.
 #[inline(always)]
 fn strip_update<const SUBTRACT: bool>(
     strip: &[f64],
@@ -151,15 +140,16 @@ fn strip_update<const SUBTRACT: bool>(
     n: usize,
     acc: &mut [[f64; STRIP]; TILE_ROWS],
 ) {
+    let rows_here = rows.len() / n;
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if rows_here == TILE_ROWS && std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: avx512f is available; the function checks the lengths.
         unsafe { avx512::strip_update::<SUBTRACT>(strip, line_stride, count, rows, n, acc) };
         return;
     }
     for k in 0..count {
         let line = &strip[k * line_stride..k * line_stride + STRIP];
-        for (r, acc) in acc.iter_mut().enumerate() {
+        for (r, acc) in acc.iter_mut().take(rows_here).enumerate() {
             let scale = if SUBTRACT {
                 -rows[r * n + k]
             } else {
@@ -341,8 +331,8 @@ pub fn transposed_matvec_rows(
         }
         return;
     }
-    // Register tiles of four rows × 32 outputs; rows past the tiles and
-    // column blocks narrower than 32 take the plain loop.
+    // Strips of 32 outputs, up to four rows at a time; a last strip that
+    // runs past the table's width takes the plain loop.
     for c in (0..base + count - 1).step_by(STRIP) {
         for (g, group) in rows.chunks(TILE_ROWS * n).enumerate() {
             let first = g * TILE_ROWS;
@@ -351,7 +341,7 @@ pub fn transposed_matvec_rows(
                 continue;
             }
             let outs_here = &mut outs[first * stride..(first + rows_here) * stride];
-            if rows_here == TILE_ROWS && c + STRIP <= stride {
+            if c + STRIP <= stride {
                 let mut acc = [[0.0f64; STRIP]; TILE_ROWS];
                 strip_update::<false>(&t[c..], stride, n, group, n, &mut acc);
                 for (r, (acc, out)) in acc
