@@ -8,6 +8,8 @@
 //! Layers, bottom up:
 //! - [`engine`]: the pure engine (math and state, no I/O);
 //! - [`state`]: versioned bytes of a run's whole state;
+//! - [`runs`]: named runs under a host's limits, and [`snapshot`]: their
+//!   files, written atomically;
 //! - `python` (feature `python`): the in-process pyo3 transport.
 //!
 //! ```
@@ -22,6 +24,8 @@
 pub mod config;
 pub mod engine;
 pub mod error;
+pub mod runs;
+pub mod snapshot;
 pub mod state;
 
 #[cfg(feature = "python")]

@@ -1,0 +1,286 @@
+//! Named runs: the registry the transports share above the engine.
+//!
+//! A run is named by its client. [`Runs::open`] creates it with a config or
+//! attaches to it when it exists with the same config; every refusal is a
+//! typed [`RunError`] raised before anything changes.
+
+use std::collections::BTreeMap;
+use std::io;
+use std::path::Path;
+
+use thiserror::Error;
+
+use crate::config::{Config, MAX_DIM};
+use crate::engine::Engine;
+use crate::error::Error;
+use crate::snapshot::{self, valid_run_name};
+
+/// Limits a host puts on the runs it keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Most runs held at once.
+    pub max_runs: usize,
+    /// Largest embedding length a run may have.
+    pub max_dim: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_runs: 1024,
+            max_dim: MAX_DIM,
+        }
+    }
+}
+
+/// What [`Runs::open`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Opened {
+    /// A new run was made.
+    Created,
+    /// The run existed with the same config.
+    Attached,
+}
+
+/// Why a request about runs was refused.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum RunError {
+    /// No run has this name.
+    #[error("unknown run {0:?}")]
+    UnknownRun(String),
+    /// The name cannot name a run.
+    #[error("invalid run name {0:?}: use 1 to 128 ASCII letters, digits, '.', '_' or '-', not starting with '.'")]
+    BadName(String),
+    /// The host holds as many runs as it may.
+    #[error("too many runs: this host keeps at most {0}")]
+    TooManyRuns(usize),
+    /// The config's `dim` is over the host's limit.
+    #[error("dim {dim} is over this host's limit of {limit}")]
+    DimTooLarge {
+        /// The requested `dim`.
+        dim: usize,
+        /// The host's limit.
+        limit: usize,
+    },
+    /// The run exists with another config.
+    #[error("run {name:?} exists with a different config: existing {existing:?}, requested {requested:?}")]
+    ConfigMismatch {
+        /// The run's name.
+        name: String,
+        /// Its config.
+        existing: Box<Config>,
+        /// The config asked for.
+        requested: Box<Config>,
+    },
+    /// The engine refused the request.
+    #[error(transparent)]
+    Engine(#[from] Error),
+}
+
+impl RunError {
+    /// A stable, machine-readable code for the error kind.
+    pub fn code(&self) -> &'static str {
+        match self {
+            RunError::UnknownRun(_) => "unknown_run",
+            RunError::BadName(_) => "bad_run_name",
+            RunError::TooManyRuns(_) => "too_many_runs",
+            RunError::DimTooLarge { .. } => "dim_too_large",
+            RunError::ConfigMismatch { .. } => "config_mismatch",
+            RunError::Engine(e) => e.code(),
+        }
+    }
+}
+
+/// The runs a host keeps, by name.
+#[derive(Debug, Default)]
+pub struct Runs {
+    runs: BTreeMap<String, Engine>,
+    limits: Limits,
+}
+
+impl Runs {
+    /// No runs yet, under `limits`.
+    pub fn new(limits: Limits) -> Self {
+        Runs {
+            runs: BTreeMap::new(),
+            limits,
+        }
+    }
+
+    /// Creates run `name` with `config`, or attaches to it if it exists with
+    /// the same config.
+    pub fn open(&mut self, name: &str, config: Config) -> Result<Opened, RunError> {
+        if !valid_run_name(name) {
+            return Err(RunError::BadName(name.to_string()));
+        }
+        if let Some(existing) = self.runs.get(name) {
+            if *existing.config() == config {
+                return Ok(Opened::Attached);
+            }
+            return Err(RunError::ConfigMismatch {
+                name: name.to_string(),
+                existing: Box::new(existing.config().clone()),
+                requested: Box::new(config),
+            });
+        }
+        self.check_room(&config)?;
+        self.runs.insert(name.to_string(), Engine::new(config)?);
+        Ok(Opened::Created)
+    }
+
+    /// Adds a run read back from a snapshot, under the same limits as `open`.
+    pub fn insert(&mut self, name: &str, engine: Engine) -> Result<(), RunError> {
+        if !valid_run_name(name) {
+            return Err(RunError::BadName(name.to_string()));
+        }
+        if !self.runs.contains_key(name) {
+            self.check_room(engine.config())?;
+        }
+        self.runs.insert(name.to_string(), engine);
+        Ok(())
+    }
+
+    fn check_room(&self, config: &Config) -> Result<(), RunError> {
+        if self.runs.len() >= self.limits.max_runs {
+            return Err(RunError::TooManyRuns(self.limits.max_runs));
+        }
+        if config.dim > self.limits.max_dim {
+            return Err(RunError::DimTooLarge {
+                dim: config.dim,
+                limit: self.limits.max_dim,
+            });
+        }
+        Ok(())
+    }
+
+    /// Run `name`.
+    pub fn get(&self, name: &str) -> Result<&Engine, RunError> {
+        self.runs
+            .get(name)
+            .ok_or_else(|| RunError::UnknownRun(name.to_string()))
+    }
+
+    /// Run `name`, to update.
+    pub fn get_mut(&mut self, name: &str) -> Result<&mut Engine, RunError> {
+        self.runs
+            .get_mut(name)
+            .ok_or_else(|| RunError::UnknownRun(name.to_string()))
+    }
+
+    /// Removes run `name` and returns it.
+    pub fn close(&mut self, name: &str) -> Result<Engine, RunError> {
+        self.runs
+            .remove(name)
+            .ok_or_else(|| RunError::UnknownRun(name.to_string()))
+    }
+
+    /// The runs' names, in order.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.runs.keys().map(String::as_str)
+    }
+
+    /// How many runs are held.
+    pub fn len(&self) -> usize {
+        self.runs.len()
+    }
+
+    /// Whether no run is held.
+    pub fn is_empty(&self) -> bool {
+        self.runs.is_empty()
+    }
+
+    /// Snapshots every run into `dir` (see [`snapshot::write`]).
+    pub fn save_all(&self, dir: &Path) -> io::Result<usize> {
+        for (name, engine) in &self.runs {
+            snapshot::write(dir, name, engine)?;
+        }
+        Ok(self.runs.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn open_creates_then_attaches_with_the_same_config() {
+        let mut runs = Runs::default();
+        assert_eq!(runs.open("a", Config::new(4)), Ok(Opened::Created));
+        runs.get_mut("a").unwrap().observe(&[1.0; 4], None).unwrap();
+        assert_eq!(runs.open("a", Config::new(4)), Ok(Opened::Attached));
+        assert_eq!(runs.get("a").unwrap().stats().rows, 1);
+    }
+
+    #[test]
+    fn a_different_config_is_refused_showing_both() {
+        let mut runs = Runs::default();
+        runs.open("a", Config::new(4)).unwrap();
+        let err = runs
+            .open(
+                "a",
+                Config {
+                    alpha: 0.5,
+                    ..Config::new(4)
+                },
+            )
+            .unwrap_err();
+        assert_eq!(err.code(), "config_mismatch");
+        let message = err.to_string();
+        assert!(
+            message.contains("alpha: 0.1") && message.contains("alpha: 0.5"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn limits_and_names_are_enforced_without_changes() {
+        let mut runs = Runs::new(Limits {
+            max_runs: 1,
+            max_dim: 8,
+        });
+        assert_eq!(
+            runs.open("big", Config::new(9)).unwrap_err().code(),
+            "dim_too_large"
+        );
+        assert_eq!(
+            runs.open("../x", Config::new(2)).unwrap_err().code(),
+            "bad_run_name"
+        );
+        assert_eq!(
+            runs.open("zero", Config::new(0)).unwrap_err().code(),
+            "invalid_config"
+        );
+        runs.open("one", Config::new(2)).unwrap();
+        assert_eq!(
+            runs.open("two", Config::new(2)).unwrap_err(),
+            RunError::TooManyRuns(1)
+        );
+        assert_eq!(runs.names().collect::<Vec<_>>(), ["one"]);
+        assert_eq!(runs.close("two").unwrap_err().code(), "unknown_run");
+        runs.close("one").unwrap();
+        assert!(runs.is_empty());
+    }
+
+    #[test]
+    fn saved_runs_come_back() {
+        let dir = std::env::temp_dir().join(format!("litee-runs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut runs = Runs::default();
+        for name in ["x", "y"] {
+            runs.open(name, Config::new(3)).unwrap();
+            runs.get_mut(name)
+                .unwrap()
+                .observe(&[0.5, 1.0, -2.0], None)
+                .unwrap();
+        }
+        assert_eq!(runs.save_all(&dir).unwrap(), 2);
+        let mut back = Runs::default();
+        for (name, engine) in snapshot::restore(&dir).unwrap().runs {
+            back.insert(&name, engine).unwrap();
+        }
+        assert_eq!(back.names().collect::<Vec<_>>(), ["x", "y"]);
+        assert_eq!(back.get("x").unwrap(), runs.get("x").unwrap());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
