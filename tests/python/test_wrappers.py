@@ -130,6 +130,19 @@ def test_vector_reset_ends_every_episode():
     assert env.bonus.stats()["matrices"] == 0
 
 
+def test_disabled_autoreset_with_a_reset_mask_ends_just_those_episodes():
+    envs = cartpoles(3, AutoresetMode.DISABLED)
+    embed = Projection(4)
+    env = VectorLiteeBonus(envs, embed, scope="episode")
+    env.reset(seed=7)
+    env.step(env.action_space.sample())
+    assert env.bonus.stats()["matrices"] == 3
+    env.reset(options={"reset_mask": np.array([True, False, True])})
+    assert env.bonus.stats()["matrices"] == 1
+    _, _, _, _, infos = env.step(env.action_space.sample())
+    assert np.all(infos["_litee_bonus"]), "without autoreset every step is a transition"
+
+
 @pytest.mark.parametrize("litee_outside", [True, False])
 def test_vector_record_episode_statistics_in_either_order(litee_outside):
     envs = cartpoles(2, AutoresetMode.NEXT_STEP)
