@@ -1,9 +1,8 @@
 //! Snapshot files: one run's name and state, written atomically.
 //!
-//! Layout: the magic `LTRUN\0`, a little-endian `u16` format version, a
-//! little-endian `u32` CRC-32 of the rest, then the rest: the run name's
-//! length (`u16`) and UTF-8 bytes, then the engine's exported state (which
-//! carries its own version and checksum). A file is written to a temporary
+//! Layout: a frame (magic `LTRUN\0`, version, CRC-32; see
+//! `state.rs`) around the run name's length (`u16`) and UTF-8 bytes, then the
+//! engine's exported state (which carries its own version and checksum). A file is written to a temporary
 //! name, synced, and renamed over the old one, so a crash leaves either the
 //! old snapshot or the new one, never a torn file under the real name.
 
@@ -12,13 +11,19 @@ use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
 use crate::engine::Engine;
+use crate::state::Frame;
 
-const MAGIC: &[u8; 6] = b"LTRUN\0";
 /// The snapshot file format this build writes and reads.
 pub const SNAPSHOT_VERSION: u16 = 1;
 /// The extension of snapshot files.
 pub const EXTENSION: &str = "litee";
-const HEADER: usize = MAGIC.len() + 2 + 4;
+
+const SNAPSHOT: Frame = Frame {
+    magic: b"LTRUN\0",
+    version: SNAPSHOT_VERSION,
+    what: "a litee snapshot",
+    kind: "snapshot",
+};
 
 /// Whether `name` can name a run (and so a file): 1 to 128 ASCII letters,
 /// digits, `.`, `_` or `-`, not starting with `.`.
@@ -42,30 +47,12 @@ pub fn encode(name: &str, engine: &Engine) -> Vec<u8> {
     rest.extend_from_slice(&(name.len() as u16).to_le_bytes());
     rest.extend_from_slice(name.as_bytes());
     rest.extend_from_slice(&state);
-    let mut bytes = Vec::with_capacity(HEADER + rest.len());
-    bytes.extend_from_slice(MAGIC);
-    bytes.extend_from_slice(&SNAPSHOT_VERSION.to_le_bytes());
-    bytes.extend_from_slice(&crc32fast::hash(&rest).to_le_bytes());
-    bytes.extend_from_slice(&rest);
-    bytes
+    SNAPSHOT.encode(&rest)
 }
 
 /// Decodes a snapshot into its run name and engine, or says what is wrong.
 pub fn decode(bytes: &[u8]) -> Result<(String, Engine), String> {
-    if bytes.len() < HEADER || &bytes[..MAGIC.len()] != MAGIC {
-        return Err("not a litee snapshot (bad magic)".into());
-    }
-    let version = u16::from_le_bytes([bytes[6], bytes[7]]);
-    if version != SNAPSHOT_VERSION {
-        return Err(format!(
-            "snapshot format version {version}, this build reads {SNAPSHOT_VERSION}"
-        ));
-    }
-    let crc = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    let rest = &bytes[HEADER..];
-    if crc32fast::hash(rest) != crc {
-        return Err("checksum mismatch (torn or corrupt)".into());
-    }
+    let rest = SNAPSHOT.decode(bytes)?;
     let name_len = match rest {
         [a, b, ..] => usize::from(u16::from_le_bytes([*a, *b])),
         _ => return Err("truncated run name".into()),

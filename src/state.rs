@@ -1,50 +1,81 @@
 //! Export and import of a run's whole state as versioned, checksummed bytes.
 //!
-//! Layout: the magic `LITEE\0`, a little-endian `u16` format version, a
-//! little-endian `u32` CRC-32 of the payload, then the payload: the
-//! [`Engine`] in MessagePack. Every `f64` travels as its exact bits, so an
+//! Layout: a [`Frame`] with the magic `LITEE\0` around the [`Engine`] in
+//! MessagePack. Every `f64` travels as its exact bits, so an
 //! imported run continues bit-identically.
 
 use crate::engine::{Engine, Matrices};
 use crate::error::{Error, Result};
 
-const MAGIC: &[u8; 6] = b"LITEE\0";
 /// The format version this build writes and reads.
 pub const STATE_VERSION: u16 = 1;
-const HEADER: usize = MAGIC.len() + 2 + 4;
+
+const STATE: Frame = Frame {
+    magic: b"LITEE\0",
+    version: STATE_VERSION,
+    what: "litee state",
+    kind: "state",
+};
+
+/// A versioned, checksummed byte frame: a 6-byte magic, a little-endian
+/// `u16` format version, a little-endian `u32` CRC-32 of the payload, then
+/// the payload. State bytes and snapshot files are both framed this way.
+pub(crate) struct Frame {
+    /// The magic that opens the frame.
+    pub magic: &'static [u8; 6],
+    /// The format version this build writes and reads.
+    pub version: u16,
+    /// What the frame holds, for "not ..." errors ("litee state").
+    pub what: &'static str,
+    /// The format's short name, for version errors ("state").
+    pub kind: &'static str,
+}
+
+impl Frame {
+    const HEADER: usize = 6 + 2 + 4;
+
+    /// `payload` in a frame.
+    pub fn encode(&self, payload: &[u8]) -> Vec<u8> {
+        let mut bytes = Vec::with_capacity(Self::HEADER + payload.len());
+        bytes.extend_from_slice(self.magic);
+        bytes.extend_from_slice(&self.version.to_le_bytes());
+        bytes.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        bytes.extend_from_slice(payload);
+        bytes
+    }
+
+    /// The payload of a frame, after checking its magic, version and checksum.
+    pub fn decode<'a>(&self, bytes: &'a [u8]) -> std::result::Result<&'a [u8], String> {
+        if bytes.len() < Self::HEADER || &bytes[..6] != self.magic {
+            return Err(format!("not {} (bad magic)", self.what));
+        }
+        let version = u16::from_le_bytes([bytes[6], bytes[7]]);
+        if version != self.version {
+            return Err(format!(
+                "{} format version {version}, this build reads {}",
+                self.kind, self.version
+            ));
+        }
+        let crc = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        let payload = &bytes[Self::HEADER..];
+        if crc32fast::hash(payload) != crc {
+            return Err("checksum mismatch (truncated or corrupt)".into());
+        }
+        Ok(payload)
+    }
+}
 
 impl Engine {
     /// The run's whole state as bytes that [`Engine::import`] restores.
     pub fn export(&self) -> Vec<u8> {
         // Serialising plain data into a Vec cannot fail.
-        let payload = rmp_serde::to_vec(self).unwrap_or_default();
-        let mut bytes = Vec::with_capacity(HEADER + payload.len());
-        bytes.extend_from_slice(MAGIC);
-        bytes.extend_from_slice(&STATE_VERSION.to_le_bytes());
-        bytes.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-        bytes.extend_from_slice(&payload);
-        bytes
+        STATE.encode(&rmp_serde::to_vec(self).unwrap_or_default())
     }
 
     /// Restores a run from [`Engine::export`]'s bytes, checking the magic,
     /// version, checksum and the consistency of every part.
     pub fn import(bytes: &[u8]) -> Result<Engine> {
-        if bytes.len() < HEADER || &bytes[..MAGIC.len()] != MAGIC {
-            return Err(Error::InvalidState("not litee state (bad magic)".into()));
-        }
-        let version = u16::from_le_bytes([bytes[6], bytes[7]]);
-        if version != STATE_VERSION {
-            return Err(Error::InvalidState(format!(
-                "state format version {version}, this build reads {STATE_VERSION}"
-            )));
-        }
-        let crc = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-        let payload = &bytes[HEADER..];
-        if crc32fast::hash(payload) != crc {
-            return Err(Error::InvalidState(
-                "checksum mismatch (truncated or corrupt)".into(),
-            ));
-        }
+        let payload = STATE.decode(bytes).map_err(Error::InvalidState)?;
         let engine: Engine = rmp_serde::from_slice(payload)
             .map_err(|e| Error::InvalidState(format!("undecodable payload: {e}")))?;
         engine.check()?;
