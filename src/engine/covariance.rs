@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use super::kernels::{
     cholesky_in_place, dot, forward_solve, lower_rank_update, lower_solve_rows,
-    transposed_matvec_rows, Strided,
+    transposed_matvec_rows,
 };
 use crate::error::{Error, Result};
 
@@ -188,15 +188,8 @@ impl Covariance {
 
     /// Adds the pending rows to the anchor and factors it again.
     fn reanchor(&mut self) {
-        let (dim, k) = (self.dim(), self.pending_rows());
-        let rows = Strided {
-            values: &self.pending,
-            rows: dim,
-            columns: k,
-            row_stride: 1,
-            column_stride: dim,
-        };
-        lower_rank_update(&mut self.exact, 1.0, rows);
+        let dim = self.dim();
+        lower_rank_update(&mut self.exact, &self.pending);
         self.pending.clear();
         let mut factor = self.exact.clone();
         // `exact` is λI plus outer products, positive definite for λ > 0.

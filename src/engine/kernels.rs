@@ -371,48 +371,38 @@ pub fn transposed_matvec_rows(
     }
 }
 
-/// A read-only matrix view: entry `(i, j)` is
-/// `values[i · row_stride + j · column_stride]`.
-#[derive(Clone, Copy)]
-pub struct Strided<'a> {
-    pub values: &'a [f64],
-    pub rows: usize,
-    pub columns: usize,
-    pub row_stride: usize,
-    pub column_stride: usize,
-}
-
 /// Column panel width of [`lower_rank_update`].
 const PANEL: usize = 64;
 
-/// `target += scale · V Vᵀ` on the lower triangle of the square column-major
-/// `target` (entries above the diagonal inside each 64-wide panel's diagonal
-/// block are touched too), one matrix product per column panel.
-pub fn lower_rank_update(target: &mut nalgebra::DMatrix<f64>, scale: f64, v: Strided<'_>) {
+/// `target += Σ_r row_r row_rᵀ` on the lower triangle of the square
+/// column-major `target`, for the row-major rows of `rows` (entries above the
+/// diagonal inside each 64-wide panel's diagonal block are touched too), one
+/// matrix product per column panel.
+pub fn lower_rank_update(target: &mut nalgebra::DMatrix<f64>, rows: &[f64]) {
     let n = target.nrows();
-    let last = (v.rows.max(1) - 1) * v.row_stride + (v.columns.max(1) - 1) * v.column_stride;
-    assert!(target.ncols() == n && v.rows == n && (v.columns == 0 || last < v.values.len()));
-    if v.columns == 0 {
+    assert!(target.ncols() == n && rows.len().is_multiple_of(n.max(1)));
+    let count = rows.len() / n.max(1);
+    if count == 0 {
         return;
     }
     let c = target.as_mut_slice();
     for start in (0..n).step_by(PANEL) {
         let width = PANEL.min(n - start);
-        // SAFETY: every index the product touches is inside the slices: rows
-        // start..n of V (bounded by `last`, asserted) and the block
+        // SAFETY: the product reads rows[r·n + i] for r < count, i in
+        // start..n (inside `rows`, asserted) and writes the block
         // (start..n) × (start..start + width) of the n×n target.
         unsafe {
             matrixmultiply::dgemm(
                 n - start,
-                v.columns,
+                count,
                 width,
-                scale,
-                v.values.as_ptr().add(start * v.row_stride),
-                v.row_stride as isize,
-                v.column_stride as isize,
-                v.values.as_ptr().add(start * v.row_stride),
-                v.column_stride as isize,
-                v.row_stride as isize,
+                1.0,
+                rows.as_ptr().add(start),
+                1,
+                n as isize,
+                rows.as_ptr().add(start),
+                n as isize,
+                1,
                 1.0,
                 c.as_mut_ptr().add(start * n + start),
                 1,
