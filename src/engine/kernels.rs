@@ -319,15 +319,7 @@ pub fn transposed_matvec_rows(
             .zip(outs.chunks_exact_mut(stride))
             .enumerate()
         {
-            let width = base + r;
-            for (i, &scale) in row.iter().enumerate() {
-                for (o, v) in out[..width]
-                    .iter_mut()
-                    .zip(&t[i * stride..i * stride + width])
-                {
-                    *o = v.mul_add(scale, *o);
-                }
-            }
+            accumulate_columns(t, stride, 0..base + r, row, out);
         }
         return;
     }
@@ -359,14 +351,28 @@ pub fn transposed_matvec_rows(
                     .enumerate()
                 {
                     let end = (base + first + r).clamp(c, c + STRIP);
-                    for (i, &scale) in row.iter().enumerate() {
-                        let line = &t[i * stride + c..i * stride + end];
-                        for (o, v) in out[c..end].iter_mut().zip(line) {
-                            *o = v.mul_add(scale, *o);
-                        }
-                    }
+                    accumulate_columns(t, stride, c..end, row, out);
                 }
             }
+        }
+    }
+}
+
+/// `out[j] += Σ_i row[i] · t[i·stride + j]` for `j` in `columns`, summed
+/// over `i` in order: the plain loop of [`transposed_matvec_rows`].
+#[inline(always)]
+fn accumulate_columns(
+    t: &[f64],
+    stride: usize,
+    columns: std::ops::Range<usize>,
+    row: &[f64],
+    out: &mut [f64],
+) {
+    let out = &mut out[columns.clone()];
+    for (i, &scale) in row.iter().enumerate() {
+        let line = &t[i * stride + columns.start..i * stride + columns.end];
+        for (o, v) in out.iter_mut().zip(line) {
+            *o = v.mul_add(scale, *o);
         }
     }
 }
