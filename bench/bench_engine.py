@@ -75,18 +75,14 @@ class E3BTorch:
 
     def __init__(self, d):
         self.cov_inverse = torch.eye(d) * (1.0 / RIDGE)
+        self.outer = torch.empty(d, d)
 
     def observe(self, rows):
         for h in torch.as_tensor(rows, dtype=torch.float32):
             u = torch.mv(self.cov_inverse, h)
             b = torch.dot(h, u).item()
-            torch.outer(u, u, out=self._outer(u))
+            torch.outer(u, u, out=self.outer)
             self.cov_inverse.sub_(self.outer.mul_(1.0 / (1.0 + b)))
-
-    def _outer(self, u):
-        if not hasattr(self, "outer"):
-            self.outer = torch.empty(len(u), len(u))
-        return self.outer
 
     def variances(self, probes):
         p = torch.as_tensor(probes, dtype=torch.float32)
