@@ -110,6 +110,24 @@ pub struct Config {
     pub seed: u64,
 }
 
+impl fmt::Display for Config {
+    /// The contract's field names and values: `dim=64 ridge=1 alpha=0.1 ...`.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "dim={} ridge={} alpha={} mode={} scope={} form={} normalize={} seed={}",
+            self.dim,
+            self.ridge,
+            self.alpha,
+            self.mode,
+            self.scope,
+            self.form,
+            self.normalize,
+            self.seed
+        )
+    }
+}
+
 impl Config {
     /// A config of embedding length `dim` with every other field at its default.
     pub fn new(dim: usize) -> Self {

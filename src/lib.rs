@@ -10,7 +10,11 @@
 //! - [`state`]: versioned bytes of a run's whole state;
 //! - [`runs`]: named runs under a host's limits, and [`snapshot`]: their
 //!   files, written atomically;
-//! - `python` (feature `python`): the in-process pyo3 transport.
+//! - [`service`] (feature `server`, on by default): the request/reply
+//!   vocabulary of the sidecar and the handler that keeps runs, retries and
+//!   snapshots;
+//! - [`server`]: the ZeroMQ transport and the `litee-server` command line;
+//!   `python` (feature `python`): the in-process pyo3 transport.
 //!
 //! ```
 //! use litee::{Config, Engine};
@@ -25,6 +29,10 @@ pub mod config;
 pub mod engine;
 pub mod error;
 pub mod runs;
+#[cfg(feature = "server")]
+pub mod server;
+#[cfg(feature = "server")]
+pub mod service;
 pub mod snapshot;
 pub mod state;
 

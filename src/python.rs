@@ -1,4 +1,5 @@
-//! The in-process transport: pyo3 bindings of [`Engine`] as `litee._engine`.
+//! The in-process transport: pyo3 bindings of [`Engine`] as `litee._engine`,
+//! and `serve`, the `litee-server` entry point for `python -m litee serve`.
 //!
 //! Thin by design: arrays in, arrays out, engine errors raised as
 //! `litee.LiteeError` (a `ValueError`). The GIL is released while the engine
@@ -232,10 +233,21 @@ impl PyEngine {
     }
 }
 
+/// Runs `litee-server` with these command-line arguments (without the
+/// program name) until SIGTERM or SIGINT; returns its exit code.
+#[pyfunction]
+fn serve(py: Python<'_>, args: Vec<String>) -> i32 {
+    let argv: Vec<String> = std::iter::once("litee-server".to_string())
+        .chain(args)
+        .collect();
+    py.detach(|| crate::server::main(argv))
+}
+
 /// The native half of the `litee` package.
 #[pymodule]
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyEngine>()?;
+    m.add_function(wrap_pyfunction!(serve, m)?)?;
     m.add("LiteeError", m.py().get_type::<LiteeError>())?;
     m.add("STATE_VERSION", crate::state::STATE_VERSION)?;
     Ok(())

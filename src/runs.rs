@@ -63,7 +63,9 @@ pub enum RunError {
         limit: usize,
     },
     /// The run exists with another config.
-    #[error("run {name:?} exists with a different config: existing {existing:?}, requested {requested:?}")]
+    #[error(
+        "run {name:?} exists with a different config: existing {existing}; requested {requested}"
+    )]
     ConfigMismatch {
         /// The run's name.
         name: String,
@@ -227,7 +229,7 @@ mod tests {
         assert_eq!(err.code(), "config_mismatch");
         let message = err.to_string();
         assert!(
-            message.contains("alpha: 0.1") && message.contains("alpha: 0.5"),
+            message.contains("alpha=0.1") && message.contains("alpha=0.5"),
             "{message}"
         );
     }

@@ -3,15 +3,16 @@
 The bonus of a transition is a linear-bandit width on phi(s'), the critic's
 embedding of the next state: UCB sqrt(phi^T A^-1 phi) or a Thompson draw
 N(0, phi^T A^-1 phi), with A = ridge*I + sum phi phi^T. The shaped reward is
-r + alpha * bonus. The math runs in a Rust engine, in-process.
+r + alpha * bonus. The math runs in a Rust engine, in-process by default or
+in a shared litee-server (`backend="tcp://HOST:PORT"`, `run="name"`).
 
     bonus = litee.Bonus(dim=64, alpha=0.1)
     out = bonus.observe(embeddings)      # (B, 64) float32 or float64
     shaped = rewards + out.reward
 """
 
-from litee._bonus import Bonus, Bonuses
+from litee._bonus import Bonus, Bonuses, ServerUnavailable
 from litee._engine import STATE_VERSION, LiteeError
 
-__all__ = ["Bonus", "Bonuses", "LiteeError", "STATE_VERSION"]
+__all__ = ["Bonus", "Bonuses", "LiteeError", "STATE_VERSION", "ServerUnavailable"]
 __version__ = "0.1.0"

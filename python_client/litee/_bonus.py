@@ -40,8 +40,16 @@ def _as_ids(env_ids: Any) -> np.ndarray | None:
     return np.ascontiguousarray(ids, dtype=np.uint64)
 
 
+class ServerUnavailable(ConnectionError):
+    """No litee-server answered in time, after every retry."""
+
+
+EMBEDDED = "embedded"
+"""The default backend: the engine runs in this process."""
+
+
 class Bonus:
-    """One run of Litee bonuses, computed in-process by the Rust engine.
+    """One run of Litee bonuses, computed by the Rust engine in-process or by a litee-server.
 
     Args:
         dim: embedding length d.
@@ -53,9 +61,18 @@ class Bonus:
         form: "sqrt" (Litee) or "quadratic" (E3B's elliptical bonus b).
         normalize: "none", or "std" to divide by the running std of raw bonuses.
         seed: seed of the Thompson-sampling draws.
+        backend: "embedded" (the default: nothing to start), or the address of
+            a litee-server, "tcp://HOST:PORT" or "ipc://PATH".
+        run: with a server, the run's name. Every Bonus naming the same run
+            shares its state; attaching with a different config is an error.
+        timeout: with a server, seconds to wait for each reply before retrying.
+        retries: with a server, how often a request is retried before
+            `litee.ServerUnavailable` is raised. A retry is never applied twice.
 
     Invalid input raises `litee.LiteeError` (a ValueError) and changes nothing.
-    The object is safe to share between threads; the engine releases the GIL.
+    The object is safe to share between threads; the embedded engine releases
+    the GIL. A Bonus on a server pickles as its address and run, so a worker
+    process that unpickles it attaches to the same run.
     """
 
     def __init__(
@@ -68,8 +85,48 @@ class Bonus:
         form: str = "sqrt",
         normalize: str = "none",
         seed: int = 0,
+        *,
+        backend: str = EMBEDDED,
+        run: str | None = None,
+        timeout: float = 5.0,
+        retries: int = 2,
     ) -> None:
-        self._engine = _engine.Engine(dim, ridge, alpha, mode, scope, form, normalize, seed)
+        if backend == EMBEDDED:
+            if run is not None:
+                raise _engine.LiteeError("run= names a run on a litee-server; the embedded backend has none")
+            self._engine = _engine.Engine(dim, ridge, alpha, mode, scope, form, normalize, seed)
+        else:
+            config = dict(dim=dim, ridge=ridge, alpha=alpha, mode=mode, scope=scope, form=form, normalize=normalize)
+            self._engine = _remote(backend, run, {**config, "seed": seed}, timeout, retries)
+
+    @classmethod
+    def attach(cls, backend: str, run: str, *, timeout: float = 5.0, retries: int = 2) -> Bonus:
+        """Attaches to an existing run on a litee-server, whatever its config."""
+        bonus = cls.__new__(cls)
+        bonus._engine = _remote(backend, run, None, timeout, retries)
+        return bonus
+
+    @property
+    def backend(self) -> str:
+        """"embedded", or the server's address."""
+        return getattr(self._engine, "address", EMBEDDED)
+
+    @property
+    def run(self) -> str | None:
+        """The run's name on the server (None when embedded)."""
+        return getattr(self._engine, "run", None)
+
+    def close(self) -> None:
+        """Closes the connection to the server (the run stays there); nothing to do when embedded."""
+        close = getattr(self._engine, "close", None)
+        if close is not None:
+            close()
+
+    def __enter__(self) -> Bonus:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
     def observe(self, embeddings: Any, env_ids: Any = None) -> Bonuses:
         """Bonuses for a (B, d) or (d,) batch, rows applied in order.
@@ -115,12 +172,30 @@ class Bonus:
         self._engine.import_state(bytes(state))
 
     def __getstate__(self) -> dict[str, Any]:
-        return self.state_dict()
+        if self.backend == EMBEDDED:
+            return self.state_dict()
+        engine = self._engine
+        return {"backend": engine.address, "run": engine.run, "timeout": engine.timeout, "retries": engine.retries}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        if "backend" in state:
+            self._engine = _remote(state["backend"], state["run"], None, state["timeout"], state["retries"])
+            return
         self._engine = _engine.Engine(1, 1.0, 0.0, "ucb", "run", "sqrt", "none", 0)
         self.load_state_dict(state)
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in self.config.items())
+        if self.backend != EMBEDDED:
+            fields += f", backend={self.backend!r}, run={self.run!r}"
         return f"litee.Bonus({fields})"
+
+
+def _remote(address: str, run: str | None, config: dict[str, Any] | None, timeout: float, retries: int) -> Any:
+    if not isinstance(address, str) or not address.startswith(("tcp://", "ipc://")):
+        raise _engine.LiteeError(
+            f"backend must be {EMBEDDED!r} or a litee-server address (tcp://HOST:PORT or ipc://PATH), got {address!r}"
+        )
+    from litee._client import RemoteEngine
+
+    return RemoteEngine(address, run, config, timeout=timeout, retries=retries)

@@ -168,6 +168,19 @@ impl Engine {
         }
     }
 
+    /// How many matrices would be live after observing rows of `env_ids`:
+    /// those live now plus the distinct new ids (`episode` scope), or 1.
+    pub fn matrices_after(&self, env_ids: &[u64]) -> usize {
+        match &self.matrices {
+            Matrices::Run(_) => 1,
+            Matrices::Episode(envs) => {
+                let new: std::collections::BTreeSet<&u64> =
+                    env_ids.iter().filter(|id| !envs.contains_key(id)).collect();
+                envs.len() + new.len()
+            }
+        }
+    }
+
     /// Rows seen, live matrices and the last batch's bonus figures.
     pub fn stats(&self) -> Stats {
         Stats {

@@ -1,0 +1,173 @@
+"""The sidecar backend: the engine's methods, answered by a litee-server.
+
+`RemoteEngine` has the methods of the in-process `litee._engine.Engine`, so
+`litee.Bonus` runs on either unchanged. Requests follow protocol/PROTOCOL.md:
+MessagePack maps over a ZeroMQ DEALER socket, one request in flight at a
+time, retried with the same `seq` after a timeout on a fresh socket (the
+"lazy pirate" pattern); the server answers a retry with its first reply, so
+nothing is applied twice.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import uuid
+from typing import Any
+
+import msgpack
+import numpy as np
+import zmq
+
+from litee._bonus import ServerUnavailable
+from litee._engine import LiteeError
+
+PROTOCOL_VERSION = 1
+CONFIG_FIELDS = ("dim", "ridge", "alpha", "mode", "scope", "form", "normalize", "seed")
+
+
+def encode_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A config as the protocol writes it: every field, in the protocol's order."""
+    kinds = {"dim": int, "ridge": float, "alpha": float, "seed": int}
+    return {name: kinds.get(name, str)(config[name]) for name in CONFIG_FIELDS}
+
+
+def encode_embeddings(embeddings: np.ndarray) -> dict[str, Any]:
+    """A (B, d) or (d,) float32/float64 array as the protocol's embeddings map."""
+    rows = embeddings.reshape(1, -1) if embeddings.ndim == 1 else embeddings
+    dtype = "<f4" if rows.dtype == np.float32 else "<f8"
+    data = np.ascontiguousarray(rows, dtype=dtype)
+    return {"dtype": "f32" if dtype == "<f4" else "f64", "shape": list(data.shape), "data": data.tobytes()}
+
+
+def encode_request(client: str, seq: int, op: str, **fields: Any) -> bytes:
+    """One request's bytes: the header, then the op's fields in the protocol's order."""
+    message: dict[str, Any] = {"v": PROTOCOL_VERSION, "client": client, "seq": seq, "op": op}
+    for name in ("run", "config", "embeddings", "env_ids", "state"):
+        if fields.get(name) is not None:
+            message[name] = fields[name]
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def decode_arrays(reply: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (variance, bonus, reward) arrays of an observe or query reply."""
+    return tuple(np.frombuffer(reply[name], dtype="<f8").astype(np.float64) for name in ("variance", "bonus", "reward"))
+
+
+class RemoteEngine:
+    """One run on a litee-server, with the in-process engine's methods.
+
+    Args:
+        address: the server's endpoint, ``tcp://HOST:PORT`` or ``ipc://PATH``.
+        run: the run's name; clients naming the same run share its state.
+        config: the run's config (creates the run, or attaches to it if it
+            exists with the same config); None attaches to an existing run.
+        timeout: seconds to wait for each reply before retrying.
+        retries: how many times a request is sent again before giving up.
+
+    Thread-safe: one request is in flight at a time.
+    """
+
+    def __init__(
+        self, address: str, run: str, config: dict[str, Any] | None, timeout: float = 5.0, retries: int = 2
+    ) -> None:
+        if not isinstance(run, str) or not run:
+            raise LiteeError("a sidecar backend needs a run name: Bonus(..., backend=address, run='name')")
+        self.address = address
+        self.run = run
+        self.timeout = float(timeout)
+        self.retries = int(retries)
+        self._client = f"{os.getpid()}-{uuid.uuid4().hex}"
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._pid = os.getpid()
+        self._socket: zmq.Socket | None = None
+        reply = self.call("open", config=None if config is None else encode_config(config))
+        self._config = dict(reply["config"])
+
+    def _connect(self) -> zmq.Socket:
+        socket = zmq.Context.instance().socket(zmq.DEALER)
+        socket.setsockopt(zmq.LINGER, 0)
+        socket.connect(self.address)
+        return socket
+
+    def _drop_socket(self) -> None:
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+
+    def call(self, op: str, **fields: Any) -> dict[str, Any]:
+        """Sends one request and returns its reply; raises LiteeError on a refusal."""
+        fields.setdefault("run", self.run)
+        with self._lock:
+            if self._pid != os.getpid():  # a forked child must not share the parent's socket
+                self._socket, self._pid = None, os.getpid()
+                self._client = f"{os.getpid()}-{uuid.uuid4().hex}"
+            self._seq += 1
+            payload = encode_request(self._client, self._seq, op, **fields)
+            for _ in range(self.retries + 1):
+                if self._socket is None:
+                    self._socket = self._connect()
+                self._socket.send(payload)
+                reply = self._await(self._seq)
+                if reply is not None:
+                    break
+                self._drop_socket()
+            else:
+                raise ServerUnavailable(
+                    f"no reply from litee-server at {self.address} to {op!r} after {self.retries + 1} tries of "
+                    f"{self.timeout:g} s; is it running? Start one with `litee-server --bind {self.address}` "
+                    f"or `python -m litee serve --bind {self.address}`"
+                )
+        if not reply.get("ok"):
+            error = reply.get("error") or {}
+            failure = LiteeError(error.get("message", "the server refused the request"))
+            failure.code = error.get("code", "unknown")
+            raise failure
+        return reply
+
+    def _await(self, seq: int) -> dict[str, Any] | None:
+        """The reply to `seq`, skipping late replies to earlier tries; None on timeout."""
+        deadline = time.monotonic() + self.timeout
+        while (remaining := deadline - time.monotonic()) > 0:
+            if not self._socket.poll(remaining * 1000):
+                return None
+            reply = msgpack.unpackb(self._socket.recv(), raw=False)
+            if isinstance(reply, dict) and reply.get("seq") == seq:
+                return reply
+        return None
+
+    def observe(self, embeddings: np.ndarray, env_ids: np.ndarray | None = None):
+        return self._bonuses("observe", embeddings, env_ids)
+
+    def query(self, embeddings: np.ndarray, env_ids: np.ndarray | None = None):
+        return self._bonuses("query", embeddings, env_ids)
+
+    def _bonuses(self, op: str, embeddings: np.ndarray, env_ids: np.ndarray | None):
+        if embeddings.ndim not in (1, 2):
+            raise LiteeError(f"embeddings must be 1-D (d,) or 2-D (B, d), got {embeddings.ndim} dimensions")
+        ids = None if env_ids is None else env_ids.tolist()
+        return decode_arrays(self.call(op, embeddings=encode_embeddings(embeddings), env_ids=ids))
+
+    def end_episodes(self, env_ids: np.ndarray) -> None:
+        self.call("end_episodes", env_ids=env_ids.tolist())
+
+    def config(self) -> dict[str, Any]:
+        return dict(self._config)
+
+    def stats(self) -> dict[str, Any]:
+        return self.call("stats")["stats"]
+
+    def export_state(self) -> bytes:
+        return self.call("export_state")["state"]
+
+    def import_state(self, state: bytes) -> None:
+        self._config = dict(self.call("import_state", state=state)["config"])
+
+    def snapshot(self) -> None:
+        self.call("snapshot")
+
+    def close(self) -> None:
+        with self._lock:
+            self._drop_socket()

@@ -1,0 +1,174 @@
+//! The command line of `litee-server` (also `python -m litee serve`).
+
+use std::path::PathBuf;
+use std::str::FromStr;
+use std::time::Duration;
+
+use clap::{Parser, ValueEnum};
+
+use crate::config::MAX_DIM;
+use crate::runs::Limits;
+use crate::service::{Settings, SnapshotEvery};
+
+/// Serve Litee exploration bonuses over ZeroMQ: named runs, each with its
+/// own covariance state, answering batches of critic embeddings.
+#[derive(Debug, Parser)]
+#[command(name = "litee-server", version)]
+pub struct Args {
+    /// Endpoint to listen on: tcp://HOST:PORT (tcp://HOST:* picks a free
+    /// port, logged at start) or ipc://PATH. Repeat to listen on several.
+    #[arg(long, value_name = "ENDPOINT", default_value = "tcp://127.0.0.1:5555")]
+    pub bind: Vec<String>,
+
+    /// Folder for snapshots: runs found there are restored at start, and
+    /// every run is written there periodically, on request and at exit.
+    #[arg(long, value_name = "DIR")]
+    pub data_dir: Option<PathBuf>,
+
+    /// How often to snapshot changed runs: a time (30s, 5m, 1h) and/or a row
+    /// count (100000rows); repeat or comma-separate to use both. Default with
+    /// --data-dir: 60s.
+    #[arg(long, value_name = "EVERY", value_delimiter = ',')]
+    pub snapshot_every: Vec<Every>,
+
+    /// Most runs held at once.
+    #[arg(long, value_name = "N", default_value_t = Limits::default().max_runs)]
+    pub max_runs: usize,
+
+    /// Largest embedding length a run may have.
+    #[arg(long, value_name = "D", default_value_t = MAX_DIM)]
+    pub max_dim: usize,
+
+    /// Most rows in one observe or query request.
+    #[arg(long, value_name = "ROWS", default_value_t = Settings::default().max_batch)]
+    pub max_batch: usize,
+
+    /// Largest request, in bytes (up to twice this, a request gets an error
+    /// reply; beyond that, ZeroMQ drops the connection).
+    #[arg(long, value_name = "BYTES", default_value_t = Settings::default().max_message_bytes)]
+    pub max_message_bytes: usize,
+
+    /// Most env ids mid-episode in one episode-scope run.
+    #[arg(long, value_name = "N", default_value_t = Settings::default().max_envs)]
+    pub max_envs: usize,
+
+    /// Least severe log events written (to stderr).
+    #[arg(long, value_enum, default_value_t = LogLevel::Info)]
+    pub log_level: LogLevel,
+
+    /// Log lines as text or as JSON objects.
+    #[arg(long, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+impl Args {
+    /// The service settings these arguments ask for.
+    pub fn settings(&self) -> Settings {
+        let mut every = SnapshotEvery::default();
+        for spec in &self.snapshot_every {
+            match *spec {
+                Every::Interval(interval) => every.interval = Some(interval),
+                Every::Rows(rows) => every.rows = Some(rows),
+            }
+        }
+        if self.data_dir.is_some() && self.snapshot_every.is_empty() {
+            every.interval = Some(Duration::from_secs(60));
+        }
+        Settings {
+            limits: Limits {
+                max_runs: self.max_runs,
+                max_dim: self.max_dim,
+            },
+            max_batch: self.max_batch,
+            max_message_bytes: self.max_message_bytes,
+            max_envs: self.max_envs,
+            data_dir: self.data_dir.clone(),
+            snapshot_every: every,
+            ..Settings::default()
+        }
+    }
+}
+
+/// One `--snapshot-every` value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Every {
+    /// A time between snapshots.
+    Interval(Duration),
+    /// Rows observed between snapshots.
+    Rows(u64),
+}
+
+impl FromStr for Every {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let digits = s.trim_end_matches(|c: char| c.is_ascii_alphabetic());
+        let unit = &s[digits.len()..];
+        let n: u64 = digits.parse().ok().filter(|&n| n > 0).ok_or_else(|| {
+            format!("{s:?}: expected a positive count with a unit, like 30s, 5m, 1h or 100000rows")
+        })?;
+        let seconds = |factor: u64| Every::Interval(Duration::from_secs(n.saturating_mul(factor)));
+        match unit {
+            "s" => Ok(seconds(1)),
+            "m" => Ok(seconds(60)),
+            "h" => Ok(seconds(3600)),
+            "rows" => Ok(Every::Rows(n)),
+            _ => Err(format!("{s:?}: unknown unit {unit:?}; use s, m, h or rows")),
+        }
+    }
+}
+
+/// `--log-level` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogLevel {
+    /// Errors only.
+    Error,
+    /// Warnings and errors.
+    Warn,
+    /// Start, stop, runs created and restored.
+    Info,
+    /// Every refusal, retry and snapshot.
+    Debug,
+    /// Everything.
+    Trace,
+}
+
+/// `--log-format` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// `key=value` fields after the message.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn snapshot_every_takes_times_and_row_counts() {
+        assert_eq!("30s".parse(), Ok(Every::Interval(Duration::from_secs(30))));
+        assert_eq!("5m".parse(), Ok(Every::Interval(Duration::from_secs(300))));
+        assert_eq!("100000rows".parse(), Ok(Every::Rows(100_000)));
+        for bad in ["", "s", "0s", "10", "10d", "-5s"] {
+            assert!(bad.parse::<Every>().is_err(), "{bad:?}");
+        }
+        let args = Args::parse_from([
+            "litee-server",
+            "--data-dir",
+            "x",
+            "--snapshot-every",
+            "10s,500rows",
+        ]);
+        let every = args.settings().snapshot_every;
+        assert_eq!(every.interval, Some(Duration::from_secs(10)));
+        assert_eq!(every.rows, Some(500));
+        let args = Args::parse_from(["litee-server", "--data-dir", "x"]);
+        assert_eq!(
+            args.settings().snapshot_every.interval,
+            Some(Duration::from_secs(60))
+        );
+        assert_eq!(args.bind, ["tcp://127.0.0.1:5555"]);
+    }
+}

@@ -1,0 +1,145 @@
+//! The ZeroMQ transport: a ROUTER socket in front of a [`Service`].
+//!
+//! Thin by design: each message's last frame is a request, answered with a
+//! reply behind the same envelope frames, so REQ and DEALER clients both
+//! work. Requests are applied one at a time, in the order they arrive.
+
+pub mod cli;
+
+use std::ffi::OsString;
+use std::io::IsTerminal;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use tracing::{debug, error, info, warn};
+
+use crate::service::Service;
+use cli::{Args, LogFormat, LogLevel};
+
+/// The longest the loop sleeps before looking at the stop flag again.
+const POLL: Duration = Duration::from_millis(100);
+
+/// Runs `litee-server` with command-line `args` (the first is the program
+/// name) until SIGTERM or SIGINT; returns the process exit code.
+pub fn main<I, T>(args: I) -> i32
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    let args = match Args::try_parse_from(args) {
+        Ok(args) => args,
+        Err(e) => {
+            let _ = e.print();
+            return e.exit_code();
+        }
+    };
+    init_logging(&args);
+    match serve(&args) {
+        Ok(()) => 0,
+        Err(message) => {
+            error!("{message}");
+            1
+        }
+    }
+}
+
+fn init_logging(args: &Args) {
+    let level = match args.log_level {
+        LogLevel::Error => tracing::Level::ERROR,
+        LogLevel::Warn => tracing::Level::WARN,
+        LogLevel::Info => tracing::Level::INFO,
+        LogLevel::Debug => tracing::Level::DEBUG,
+        LogLevel::Trace => tracing::Level::TRACE,
+    };
+    let builder = tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(false);
+    // A second server in the same process (Python) keeps the first logger.
+    let _ = match args.log_format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+fn serve(args: &Args) -> Result<(), String> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(signal, Arc::clone(&stop))
+            .map_err(|e| format!("cannot handle signal {signal}: {e}"))?;
+    }
+    let settings = args.settings();
+    let mut service = Service::new(settings.clone()).map_err(|e| {
+        let dir = settings
+            .data_dir
+            .as_deref()
+            .unwrap_or(std::path::Path::new(""));
+        format!("data dir {}: {e}", dir.display())
+    })?;
+
+    let context = zmq::Context::new();
+    let socket = context
+        .socket(zmq::ROUTER)
+        .map_err(|e| format!("cannot make a socket: {e}"))?;
+    let hard_cap = i64::try_from(settings.max_message_bytes.saturating_mul(2)).unwrap_or(i64::MAX);
+    socket
+        .set_maxmsgsize(hard_cap)
+        .and_then(|()| socket.set_linger(1000))
+        .map_err(|e| format!("cannot set socket options: {e}"))?;
+    for endpoint in &args.bind {
+        socket
+            .bind(endpoint)
+            .map_err(|e| format!("cannot bind {endpoint}: {e}"))?;
+        let bound = match socket.get_last_endpoint() {
+            Ok(Ok(bound)) => bound,
+            _ => endpoint.clone(),
+        };
+        info!(endpoint = %bound, "listening");
+    }
+    info!(
+        version = env!("CARGO_PKG_VERSION"),
+        runs = service.runs().len(),
+        "ready"
+    );
+
+    while !stop.load(Ordering::Relaxed) {
+        let now = Instant::now();
+        let wait = service.until_tick(now).map_or(POLL, |due| due.min(POLL));
+        match socket.poll(zmq::POLLIN, wait.as_millis() as i64) {
+            Ok(_) | Err(zmq::Error::EINTR) => {}
+            Err(e) => return Err(format!("poll failed: {e}")),
+        }
+        while !stop.load(Ordering::Relaxed) {
+            match socket.recv_multipart(zmq::DONTWAIT) {
+                Ok(frames) => answer(&socket, &mut service, frames),
+                Err(zmq::Error::EAGAIN) | Err(zmq::Error::EINTR) => break,
+                Err(e) => {
+                    warn!(error = %e, "receive failed");
+                    break;
+                }
+            }
+        }
+        service.tick(Instant::now());
+    }
+    info!("stopping: writing snapshots");
+    let saved = service.save_changed();
+    info!(saved, "stopped");
+    Ok(())
+}
+
+/// Answers one message: its last frame is the request, the frames before
+/// it (the peer's identity, and REQ's empty delimiter) are sent back first.
+fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<Vec<u8>>) {
+    let Some(body) = frames.pop() else { return };
+    if frames.is_empty() {
+        return;
+    }
+    let reply = service.handle(&body);
+    frames.push(reply);
+    if let Err(e) = socket.send_multipart(frames, 0) {
+        debug!(error = %e, "reply not sent (peer gone)");
+    }
+}

@@ -1,0 +1,496 @@
+//! The service behind `litee-server`: named runs, the retry rule and
+//! snapshots, answering encoded requests with encoded replies. It knows
+//! nothing of sockets; the ZeroMQ transport (`server`) feeds it bytes.
+
+pub mod protocol;
+pub mod replay;
+
+use std::collections::BTreeMap;
+use std::io;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use serde_bytes::ByteBuf;
+use tracing::{debug, error, info, warn};
+
+use crate::engine::Engine;
+use crate::runs::{Limits, Opened, RunError, Runs};
+use crate::snapshot;
+use protocol::{
+    decode, encode, f64_bytes, Header, Op, Reply, Request, RunInfo, WireConfig, PROTOCOL_VERSION,
+};
+use replay::{Lookup, ReplayCache};
+
+/// When runs are snapshotted besides on request and at shutdown.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SnapshotEvery {
+    /// Every run changed since its last snapshot, this often.
+    pub interval: Option<Duration>,
+    /// A run, as soon as it has observed this many rows since its last snapshot.
+    pub rows: Option<u64>,
+}
+
+/// What a service allows and where it keeps snapshots.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// Most runs and largest `dim`.
+    pub limits: Limits,
+    /// Most rows in one `observe` or `query`.
+    pub max_batch: usize,
+    /// Largest request accepted, in bytes.
+    pub max_message_bytes: usize,
+    /// Most live matrices (env ids mid-episode) in one `episode`-scope run.
+    pub max_envs: usize,
+    /// Clients whose latest reply is kept for retries.
+    pub max_clients: usize,
+    /// Where snapshots are written and restored from; none: no persistence.
+    pub data_dir: Option<PathBuf>,
+    /// Periodic snapshots.
+    pub snapshot_every: SnapshotEvery,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            limits: Limits::default(),
+            max_batch: 65_536,
+            max_message_bytes: 256 << 20,
+            max_envs: 4096,
+            max_clients: 65_536,
+            data_dir: None,
+            snapshot_every: SnapshotEvery::default(),
+        }
+    }
+}
+
+/// A refused request: a stable code and a message for people.
+#[derive(Debug, Clone, PartialEq)]
+struct Refusal {
+    code: &'static str,
+    message: String,
+}
+
+impl Refusal {
+    fn new(code: &'static str, message: impl Into<String>) -> Self {
+        Refusal {
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+impl From<RunError> for Refusal {
+    fn from(e: RunError) -> Self {
+        Refusal::new(e.code(), e.to_string())
+    }
+}
+
+impl From<crate::Error> for Refusal {
+    fn from(e: crate::Error) -> Self {
+        Refusal::new(e.code(), e.to_string())
+    }
+}
+
+/// Book-keeping beside each run's engine.
+#[derive(Debug, Default)]
+struct RunMeta {
+    /// Changed since its last snapshot.
+    dirty: bool,
+    /// Its row count at the last snapshot.
+    rows_at_snapshot: u64,
+    /// `observe` requests applied by this process.
+    batches: u64,
+}
+
+/// Runs, their snapshots and the retry cache, behind one request handler.
+#[derive(Debug)]
+pub struct Service {
+    settings: Settings,
+    runs: Runs,
+    meta: BTreeMap<String, RunMeta>,
+    replies: ReplayCache,
+    last_periodic: Instant,
+}
+
+impl Service {
+    /// A service under `settings`, with every run restored from the data
+    /// folder (created if missing). Unreadable snapshots are set aside and
+    /// logged; only an unusable folder is an error.
+    pub fn new(settings: Settings) -> io::Result<Self> {
+        let mut service = Service {
+            runs: Runs::new(settings.limits),
+            meta: BTreeMap::new(),
+            replies: ReplayCache::new(settings.max_clients),
+            last_periodic: Instant::now(),
+            settings,
+        };
+        if let Some(dir) = service.settings.data_dir.clone() {
+            std::fs::create_dir_all(&dir)?;
+            let restored = snapshot::restore(&dir)?;
+            for (path, reason) in &restored.set_aside {
+                warn!(file = %path.display(), reason = %reason, "snapshot set aside, not loaded");
+            }
+            for (name, engine) in restored.runs {
+                let rows = engine.stats().rows;
+                match service.runs.insert(&name, engine) {
+                    Ok(()) => {
+                        info!(run = %name, rows, "run restored");
+                        service.meta.insert(
+                            name,
+                            RunMeta {
+                                rows_at_snapshot: rows,
+                                ..RunMeta::default()
+                            },
+                        );
+                    }
+                    Err(e) => warn!(run = %name, reason = %e, "snapshot not restored"),
+                }
+            }
+        }
+        Ok(service)
+    }
+
+    /// Answers one encoded request with one encoded reply. Never panics on
+    /// anything a client sends; a refused request changes nothing.
+    pub fn handle(&mut self, body: &[u8]) -> Vec<u8> {
+        let header: Result<Header, String> = decode(body);
+        let seq = header.as_ref().ok().and_then(|h| h.seq);
+        let refuse = |r: Refusal| encode(&Reply::error(seq, r.code, r.message));
+        if body.len() > self.settings.max_message_bytes {
+            return refuse(Refusal::new(
+                "message_too_large",
+                format!(
+                    "request of {} bytes is over this server's limit of {}",
+                    body.len(),
+                    self.settings.max_message_bytes
+                ),
+            ));
+        }
+        let (client, seq) = match check_header(header) {
+            Ok(identity) => identity,
+            Err(r) => return refuse(r),
+        };
+        match self.replies.lookup(&client, seq) {
+            Lookup::Replay(reply) => {
+                debug!(client = %client, seq, "retry answered with its first reply");
+                return reply.to_vec();
+            }
+            Lookup::Stale(latest) => {
+                return refuse(Refusal::new(
+                    "stale_seq",
+                    format!(
+                    "seq {seq} is older than this client's latest request ({latest}); not applied"
+                ),
+                ))
+            }
+            Lookup::New => {}
+        }
+        let request: Request = match decode(body) {
+            Ok(request) => request,
+            Err(e) => {
+                return refuse(Refusal::new(
+                    "bad_request",
+                    format!("malformed request: {e}"),
+                ))
+            }
+        };
+        let Some(op) = Op::from_name(&request.op) else {
+            let known: Vec<&str> = Op::ALL.iter().map(|(name, _)| *name).collect();
+            return refuse(Refusal::new(
+                "unknown_op",
+                format!("unknown op {:?}; known: {}", request.op, known.join(", ")),
+            ));
+        };
+        let reply = match self.apply(op, &request) {
+            Ok(reply) => encode(&reply),
+            Err(r) => {
+                debug!(client = %client, seq, op = %request.op, code = r.code, "refused");
+                refuse(r)
+            }
+        };
+        if op.replays() {
+            self.replies.record(&client, seq, reply.clone());
+        }
+        reply
+    }
+
+    fn apply(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
+        let mut reply = Reply::ok(request.seq);
+        match op {
+            Op::Ping => {
+                reply.server = Some(format!("litee-server {}", env!("CARGO_PKG_VERSION")));
+            }
+            Op::Open => {
+                let name = run_name(request)?;
+                // Without a config, `open` only attaches to an existing run.
+                let opened = match &request.config {
+                    Some(config) => self.runs.open(name, config.to_config()?)?,
+                    None => self.runs.get(name).map(|_| Opened::Attached)?,
+                };
+                if opened == Opened::Created {
+                    info!(run = %name, dim = self.runs.get(name)?.config().dim, "run created");
+                    self.meta.insert(
+                        name.to_string(),
+                        RunMeta {
+                            dirty: true,
+                            ..RunMeta::default()
+                        },
+                    );
+                }
+                let engine = self.runs.get(name)?;
+                reply.opened = Some(
+                    match opened {
+                        Opened::Created => "created",
+                        Opened::Attached => "attached",
+                    }
+                    .into(),
+                );
+                reply.config = Some(WireConfig::from_config(engine.config()));
+                reply.rows = Some(engine.stats().rows);
+            }
+            Op::Observe | Op::Query => {
+                let name = run_name(request)?;
+                let (count, dim, rows) = field(&request.embeddings, "embeddings")?
+                    .to_f64()
+                    .map_err(|e| Refusal::new("bad_embeddings", e))?;
+                if count > self.settings.max_batch {
+                    return Err(Refusal::new(
+                        "batch_too_large",
+                        format!(
+                            "batch of {count} rows is over this server's limit of {}",
+                            self.settings.max_batch
+                        ),
+                    ));
+                }
+                let ids = request.env_ids.as_deref();
+                let max_envs = self.settings.max_envs;
+                let engine = self.runs.get_mut(name)?;
+                let expected = engine.config().dim;
+                if dim != expected {
+                    return Err(crate::Error::WrongDim { expected, got: dim }.into());
+                }
+                if op == Op::Observe {
+                    let live = ids.map_or(0, |ids| engine.matrices_after(ids));
+                    if live > max_envs {
+                        return Err(Refusal::new(
+                            "too_many_envs",
+                            format!("this batch would keep {live} env ids mid-episode; this server allows {max_envs} per run (end episodes to free them)"),
+                        ));
+                    }
+                }
+                let out = if op == Op::Observe {
+                    engine.observe(&rows, ids)?
+                } else {
+                    engine.query(&rows, ids)?
+                };
+                let total = engine.stats().rows;
+                reply.variance = Some(ByteBuf::from(f64_bytes(&out.variance)));
+                reply.bonus = Some(ByteBuf::from(f64_bytes(&out.bonus)));
+                reply.reward = Some(ByteBuf::from(f64_bytes(&out.reward)));
+                reply.rows = Some(total);
+                let meta = self.meta.entry(name.to_string()).or_default();
+                meta.dirty = true;
+                if op == Op::Observe {
+                    meta.batches += 1;
+                    let due = self
+                        .settings
+                        .snapshot_every
+                        .rows
+                        .is_some_and(|every| total - meta.rows_at_snapshot >= every);
+                    if due && self.settings.data_dir.is_some() {
+                        // A failed snapshot is logged; the batch itself was applied.
+                        let _ = self.save(name);
+                    }
+                }
+            }
+            Op::EndEpisodes => {
+                let name = run_name(request)?;
+                let ids = field(&request.env_ids, "env_ids")?;
+                let engine = self.runs.get_mut(name)?;
+                engine.end_episodes(ids);
+                reply.rows = Some(engine.stats().rows);
+                self.meta.entry(name.to_string()).or_default().dirty = true;
+            }
+            Op::Stats => {
+                let engine = self.runs.get(run_name(request)?)?;
+                reply.stats = Some(engine.stats().into());
+            }
+            Op::Snapshot => {
+                if self.settings.data_dir.is_none() {
+                    return Err(Refusal::new(
+                        "no_data_dir",
+                        "this server keeps no snapshots: start it with --data-dir",
+                    ));
+                }
+                let names: Vec<String> = match &request.run {
+                    Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
+                    None => self.runs.names().map(String::from).collect(),
+                };
+                for name in &names {
+                    self.save(name).map_err(|e| {
+                        Refusal::new("snapshot_failed", format!("snapshot of run {name:?}: {e}"))
+                    })?;
+                }
+                reply.saved = Some(names.len() as u64);
+            }
+            Op::ExportState => {
+                let engine = self.runs.get(run_name(request)?)?;
+                reply.state = Some(ByteBuf::from(engine.export()));
+            }
+            Op::ImportState => {
+                let name = run_name(request)?;
+                let engine = Engine::import(field(&request.state, "state")?.as_slice())?;
+                let limit = self.settings.limits.max_dim;
+                if engine.config().dim > limit {
+                    return Err(RunError::DimTooLarge {
+                        dim: engine.config().dim,
+                        limit,
+                    }
+                    .into());
+                }
+                reply.config = Some(WireConfig::from_config(engine.config()));
+                reply.rows = Some(engine.stats().rows);
+                self.runs.insert(name, engine)?;
+                info!(run = %name, rows = reply.rows, "state imported");
+                let meta = self.meta.entry(name.to_string()).or_default();
+                meta.dirty = true;
+                meta.rows_at_snapshot = 0;
+            }
+            Op::Close => {
+                let name = run_name(request)?;
+                let engine = self.runs.close(name)?;
+                self.meta.remove(name);
+                reply.rows = Some(engine.stats().rows);
+                if let Some(dir) = &self.settings.data_dir {
+                    match std::fs::remove_file(snapshot::path_of(dir, name)) {
+                        Ok(()) => {}
+                        Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+                        Err(e) => {
+                            warn!(run = %name, error = %e, "closed run's snapshot not removed")
+                        }
+                    }
+                }
+                info!(run = %name, "run closed");
+            }
+            Op::ListRuns => {
+                let runs = self
+                    .runs
+                    .names()
+                    .filter_map(|name| {
+                        let engine = self.runs.get(name).ok()?;
+                        Some(RunInfo {
+                            name: name.to_string(),
+                            config: WireConfig::from_config(engine.config()),
+                            rows: engine.stats().rows,
+                            batches: self.meta.get(name).map_or(0, |m| m.batches),
+                        })
+                    })
+                    .collect();
+                reply.runs = Some(runs);
+            }
+        }
+        Ok(reply)
+    }
+
+    /// Snapshots run `name` if a data folder is set.
+    fn save(&mut self, name: &str) -> io::Result<()> {
+        let Some(dir) = &self.settings.data_dir else {
+            return Ok(());
+        };
+        let engine = self.runs.get(name).map_err(io::Error::other)?;
+        let rows = engine.stats().rows;
+        match snapshot::write(dir, name, engine) {
+            Ok(path) => {
+                debug!(run = %name, rows, file = %path.display(), "snapshot written");
+                let meta = self.meta.entry(name.to_string()).or_default();
+                meta.dirty = false;
+                meta.rows_at_snapshot = rows;
+                Ok(())
+            }
+            Err(e) => {
+                error!(run = %name, error = %e, "snapshot failed");
+                Err(e)
+            }
+        }
+    }
+
+    /// Snapshots every run changed since its last snapshot; returns how
+    /// many were written.
+    pub fn save_changed(&mut self) -> usize {
+        if self.settings.data_dir.is_none() {
+            return 0;
+        }
+        let changed: Vec<String> = self
+            .meta
+            .iter()
+            .filter(|(_, m)| m.dirty)
+            .map(|(name, _)| name.clone())
+            .collect();
+        changed
+            .iter()
+            .filter(|name| self.save(name).is_ok())
+            .count()
+    }
+
+    /// Runs the periodic snapshot when it is due at `now`.
+    pub fn tick(&mut self, now: Instant) {
+        if let Some(interval) = self.settings.snapshot_every.interval {
+            if now.duration_since(self.last_periodic) >= interval {
+                self.last_periodic = now;
+                self.save_changed();
+            }
+        }
+    }
+
+    /// How long until the next periodic snapshot is due, if any.
+    pub fn until_tick(&self, now: Instant) -> Option<Duration> {
+        let interval = self.settings.snapshot_every.interval?;
+        Some((self.last_periodic + interval).saturating_duration_since(now))
+    }
+
+    /// The runs held, by name.
+    pub fn runs(&self) -> &Runs {
+        &self.runs
+    }
+}
+
+/// The client id and seq of a request whose header decoded, or why not.
+fn check_header(header: Result<Header, String>) -> Result<(String, u64), Refusal> {
+    let header = header
+        .map_err(|e| Refusal::new("bad_request", format!("not a MessagePack request map: {e}")))?;
+    match header.v {
+        Some(PROTOCOL_VERSION) => {}
+        Some(v) => {
+            return Err(Refusal::new(
+                "unsupported_version",
+                format!(
+                    "protocol version {v} is not supported; this server speaks {PROTOCOL_VERSION}"
+                ),
+            ))
+        }
+        None => return Err(Refusal::new("bad_request", "missing field `v`")),
+    }
+    let client = header
+        .client
+        .ok_or_else(|| Refusal::new("bad_request", "missing field `client`"))?;
+    if client.is_empty() || client.len() > 128 {
+        return Err(Refusal::new(
+            "bad_request",
+            format!("client id must be 1 to 128 bytes, got {}", client.len()),
+        ));
+    }
+    let seq = header
+        .seq
+        .ok_or_else(|| Refusal::new("bad_request", "missing field `seq`"))?;
+    Ok((client, seq))
+}
+
+fn run_name(request: &Request) -> Result<&str, Refusal> {
+    field(&request.run, "run").map(String::as_str)
+}
+
+fn field<'a, T>(value: &'a Option<T>, name: &str) -> Result<&'a T, Refusal> {
+    value
+        .as_ref()
+        .ok_or_else(|| Refusal::new("bad_request", format!("missing field `{name}`")))
+}

@@ -1,0 +1,405 @@
+//! The wire vocabulary of `litee-server`: requests and replies as
+//! MessagePack maps (`protocol/PROTOCOL.md` is the specification).
+//!
+//! Field order is part of the protocol: maps are written in the order the
+//! fields are declared here, and optional fields are left out when absent,
+//! so every message has exactly one encoding (the test vectors rely on it).
+
+use serde::{Deserialize, Serialize};
+use serde_bytes::ByteBuf;
+
+use crate::config::Config;
+use crate::engine::Stats;
+
+/// The protocol version this build speaks.
+pub const PROTOCOL_VERSION: u16 = 1;
+
+/// One request from a client.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Request {
+    /// Protocol version, [`PROTOCOL_VERSION`].
+    pub v: u16,
+    /// The client's id: the same for all its requests, unique among clients.
+    pub client: String,
+    /// The client's sequence number; a retry repeats it.
+    pub seq: u64,
+    /// What to do: `ping`, `open`, `observe`, ... (see [`Op`]).
+    pub op: String,
+    /// The run the request is about.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
+    /// `open`: the run's config.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<WireConfig>,
+    /// `observe`, `query`: the batch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embeddings: Option<Embeddings>,
+    /// `observe`, `query`, `end_episodes`: one env id per row (or per env).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub env_ids: Option<Vec<u64>>,
+    /// `import_state`: bytes from `export_state` (or the embedded backend).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<ByteBuf>,
+}
+
+/// The first fields of a request, read leniently so that even a request
+/// that fails to decode in full can be answered with its `seq`.
+#[derive(Debug, Default, Deserialize)]
+pub struct Header {
+    /// Protocol version.
+    #[serde(default)]
+    pub v: Option<u16>,
+    /// Client id.
+    #[serde(default)]
+    pub client: Option<String>,
+    /// Sequence number.
+    #[serde(default)]
+    pub seq: Option<u64>,
+}
+
+/// The operations a request can name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Op {
+    /// Liveness and version check.
+    Ping,
+    /// Create a run, or attach to it with the same config.
+    Open,
+    /// Bonuses for a batch, rows applied in order.
+    Observe,
+    /// Bonuses against the current state; only the query stream moves.
+    Query,
+    /// End the episodes of env ids (`episode` scope).
+    EndEpisodes,
+    /// Rows seen and the last batch's figures.
+    Stats,
+    /// Write snapshots now.
+    Snapshot,
+    /// The run's whole state as bytes.
+    ExportState,
+    /// Replace (or create) a run from exported bytes.
+    ImportState,
+    /// Forget a run and delete its snapshot.
+    Close,
+    /// Every run the server holds.
+    ListRuns,
+}
+
+impl Op {
+    /// Every op, by its wire name.
+    pub const ALL: [(&'static str, Op); 11] = [
+        ("ping", Op::Ping),
+        ("open", Op::Open),
+        ("observe", Op::Observe),
+        ("query", Op::Query),
+        ("end_episodes", Op::EndEpisodes),
+        ("stats", Op::Stats),
+        ("snapshot", Op::Snapshot),
+        ("export_state", Op::ExportState),
+        ("import_state", Op::ImportState),
+        ("close", Op::Close),
+        ("list_runs", Op::ListRuns),
+    ];
+
+    /// The op named `name`, if any.
+    pub fn from_name(name: &str) -> Option<Op> {
+        Op::ALL.iter().find(|(n, _)| *n == name).map(|&(_, op)| op)
+    }
+
+    /// Whether a retry of this op must get the first reply rather than a
+    /// fresh one: every op that changes state (a `query` moves the
+    /// Thompson query stream).
+    pub fn replays(self) -> bool {
+        !matches!(self, Op::Ping | Op::Stats | Op::ExportState | Op::ListRuns)
+    }
+}
+
+/// A run's config on the wire: every field but `dim` may be left out and
+/// then takes the contract's default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WireConfig {
+    /// Embedding length `d`.
+    pub dim: u64,
+    /// Ridge `λ`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ridge: Option<f64>,
+    /// Exploration coefficient `α`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    /// `ucb` or `ts`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode: Option<String>,
+    /// `run` or `episode`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scope: Option<String>,
+    /// `sqrt` or `quadratic`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub form: Option<String>,
+    /// `none` or `std`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normalize: Option<String>,
+    /// Seed of the Thompson streams.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+}
+
+impl WireConfig {
+    /// The engine config, defaults filled in; a bad name is an
+    /// `invalid_config` error.
+    pub fn to_config(&self) -> crate::Result<Config> {
+        let defaults = Config::new(0);
+        let dim = usize::try_from(self.dim).map_err(|_| crate::Error::InvalidConfig {
+            field: "dim",
+            reason: format!("{} does not fit this host", self.dim),
+        })?;
+        Ok(Config {
+            dim,
+            ridge: self.ridge.unwrap_or(defaults.ridge),
+            alpha: self.alpha.unwrap_or(defaults.alpha),
+            mode: parse_or(&self.mode, defaults.mode)?,
+            scope: parse_or(&self.scope, defaults.scope)?,
+            form: parse_or(&self.form, defaults.form)?,
+            normalize: parse_or(&self.normalize, defaults.normalize)?,
+            seed: self.seed.unwrap_or(defaults.seed),
+        })
+    }
+
+    /// Every field of `config`, spelled out.
+    pub fn from_config(config: &Config) -> Self {
+        WireConfig {
+            dim: config.dim as u64,
+            ridge: Some(config.ridge),
+            alpha: Some(config.alpha),
+            mode: Some(config.mode.as_str().into()),
+            scope: Some(config.scope.as_str().into()),
+            form: Some(config.form.as_str().into()),
+            normalize: Some(config.normalize.as_str().into()),
+            seed: Some(config.seed),
+        }
+    }
+}
+
+fn parse_or<T: std::str::FromStr<Err = crate::Error>>(
+    name: &Option<String>,
+    default: T,
+) -> crate::Result<T> {
+    name.as_deref().map_or(Ok(default), str::parse)
+}
+
+/// A batch of embeddings: raw little-endian values, row-major.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Embeddings {
+    /// `f32` or `f64`.
+    pub dtype: String,
+    /// `[B, d]`.
+    pub shape: Vec<u64>,
+    /// `B·d` values, 4 or 8 bytes each.
+    pub data: ByteBuf,
+}
+
+impl Embeddings {
+    /// Encodes `rows` (row-major, `dim` wide) as `f64`.
+    pub fn from_f64(rows: &[f64], dim: usize) -> Self {
+        let count = rows.len().checked_div(dim).unwrap_or(0);
+        Embeddings {
+            dtype: "f64".into(),
+            shape: vec![count as u64, dim as u64],
+            data: ByteBuf::from(f64_bytes(rows)),
+        }
+    }
+
+    /// Encodes `rows` (row-major, `dim` wide) as `f32`.
+    pub fn from_f32(rows: &[f32], dim: usize) -> Self {
+        let count = rows.len().checked_div(dim).unwrap_or(0);
+        Embeddings {
+            dtype: "f32".into(),
+            shape: vec![count as u64, dim as u64],
+            data: ByteBuf::from(
+                rows.iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect::<Vec<_>>(),
+            ),
+        }
+    }
+
+    /// The values as `f64` with the row count and row length, or why they
+    /// cannot be read.
+    pub fn to_f64(&self) -> Result<(usize, usize, Vec<f64>), String> {
+        let [rows, dim] = self.shape[..] else {
+            return Err(format!(
+                "shape must be [B, d], got {} entries",
+                self.shape.len()
+            ));
+        };
+        let width = match self.dtype.as_str() {
+            "f32" => 4,
+            "f64" => 8,
+            other => return Err(format!("dtype must be \"f32\" or \"f64\", got {other:?}")),
+        };
+        let expected = rows
+            .checked_mul(dim)
+            .and_then(|n| n.checked_mul(width))
+            .filter(|&n| n == self.data.len() as u64);
+        if expected.is_none() {
+            return Err(format!(
+                "shape [{rows}, {dim}] of {} needs {} bytes of data, got {}",
+                self.dtype,
+                u128::from(rows) * u128::from(dim) * u128::from(width),
+                self.data.len()
+            ));
+        }
+        let values = if width == 4 {
+            self.data
+                .chunks_exact(4)
+                .map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]])))
+                .collect()
+        } else {
+            self.data
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                .collect()
+        };
+        Ok((rows as usize, dim as usize, values))
+    }
+}
+
+/// Little-endian bytes of `values`, as replies carry arrays.
+pub fn f64_bytes(values: &[f64]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// One reply to a request.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Reply {
+    /// Protocol version, [`PROTOCOL_VERSION`].
+    pub v: u16,
+    /// The request's `seq`, or nil when it could not be read.
+    pub seq: Option<u64>,
+    /// Whether the request was applied; when false, `error` says why and
+    /// nothing changed.
+    pub ok: bool,
+    /// Why the request was refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<ErrorBody>,
+    /// `ping`: the server's name and version.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub server: Option<String>,
+    /// `open`: `created` or `attached`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub opened: Option<String>,
+    /// `open`, `import_state`: the run's config, every field spelled out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<WireConfig>,
+    /// `observe`, `query`: `b` per row, little-endian `f64`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variance: Option<ByteBuf>,
+    /// `observe`, `query`: `β` per row, little-endian `f64`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bonus: Option<ByteBuf>,
+    /// `observe`, `query`: `α·β̃` per row, little-endian `f64`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward: Option<ByteBuf>,
+    /// Rows the run has observed, after the request.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rows: Option<u64>,
+    /// `stats`: the run's figures.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<WireStats>,
+    /// `snapshot`: how many snapshot files were written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub saved: Option<u64>,
+    /// `export_state`: the run's whole state.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<ByteBuf>,
+    /// `list_runs`: every run, by name.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub runs: Option<Vec<RunInfo>>,
+}
+
+impl Reply {
+    /// A successful reply to request `seq`, fields to be filled in.
+    pub fn ok(seq: u64) -> Self {
+        Reply {
+            v: PROTOCOL_VERSION,
+            seq: Some(seq),
+            ok: true,
+            ..Reply::default()
+        }
+    }
+
+    /// A refusal of request `seq`.
+    pub fn error(seq: Option<u64>, code: &str, message: String) -> Self {
+        Reply {
+            v: PROTOCOL_VERSION,
+            seq,
+            ok: false,
+            error: Some(ErrorBody {
+                code: code.into(),
+                message,
+            }),
+            ..Reply::default()
+        }
+    }
+}
+
+/// Why a request was refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorBody {
+    /// A stable code (`wrong_dim`, `unknown_run`, ...).
+    pub code: String,
+    /// What was wrong, for people.
+    pub message: String,
+}
+
+/// A run's figures on the wire (see [`Stats`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WireStats {
+    /// Rows observed.
+    pub rows: u64,
+    /// Live covariance matrices.
+    pub matrices: u64,
+    /// Running σ of raw bonuses.
+    pub bonus_std: f64,
+    /// Mean raw bonus of the last batch.
+    pub last_mean_bonus: f64,
+    /// Largest raw bonus of the last batch.
+    pub last_max_bonus: f64,
+    /// Mean reward delta of the last batch.
+    pub last_mean_reward: f64,
+}
+
+impl From<Stats> for WireStats {
+    fn from(s: Stats) -> Self {
+        WireStats {
+            rows: s.rows,
+            matrices: s.matrices as u64,
+            bonus_std: s.bonus_std,
+            last_mean_bonus: s.last_mean_bonus,
+            last_max_bonus: s.last_max_bonus,
+            last_mean_reward: s.last_mean_reward,
+        }
+    }
+}
+
+/// One run in a `list_runs` reply.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// The run's name.
+    pub name: String,
+    /// Its config.
+    pub config: WireConfig,
+    /// Rows observed.
+    pub rows: u64,
+    /// `observe` requests this server process has applied to it.
+    pub batches: u64,
+}
+
+/// Encodes a message as the protocol writes it: a MessagePack map.
+pub fn encode<T: Serialize>(message: &T) -> Vec<u8> {
+    // Serialising these plain structs into a Vec cannot fail.
+    rmp_serde::to_vec_named(message).unwrap_or_default()
+}
+
+/// Decodes a MessagePack message.
+pub fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8]) -> Result<T, String> {
+    rmp_serde::from_slice(bytes).map_err(|e| e.to_string())
+}

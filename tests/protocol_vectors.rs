@@ -1,0 +1,331 @@
+//! The protocol's test vectors (`protocol/vectors/`), checked byte for byte.
+//!
+//! One scripted conversation is played against a real [`Service`]: every
+//! request is encoded from its typed form and every reply is what the
+//! service answered. Each vector file holds the encoded bytes and their
+//! decoded meaning; this test checks that the typed encoders, the decoders
+//! and the service all still produce exactly those bytes. The Python tests
+//! read the same files. `LITEE_BLESS_VECTORS=1 cargo test --test
+//! protocol_vectors` rewrites them after a deliberate protocol change.
+
+use std::path::{Path, PathBuf};
+
+use litee::service::protocol::{
+    decode, encode, Embeddings, Reply, Request, WireConfig, PROTOCOL_VERSION,
+};
+use litee::service::{Service, Settings};
+use litee::{Config, Engine};
+use serde_bytes::ByteBuf;
+use serde_json::{json, Value};
+
+fn vectors_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("protocol/vectors")
+}
+
+/// A MessagePack value as JSON, with `bin` written as `{"$bin": "<hex>"}`.
+fn to_json(value: &rmpv::Value) -> Value {
+    use rmpv::Value as M;
+    match value {
+        M::Nil => Value::Null,
+        M::Boolean(b) => json!(b),
+        M::Integer(i) => i
+            .as_u64()
+            .map(Value::from)
+            .or_else(|| i.as_i64().map(Value::from))
+            .unwrap_or(Value::Null),
+        M::F32(f) => json!(f),
+        M::F64(f) => json!(f),
+        M::String(s) => json!(s.as_str().unwrap_or_default()),
+        M::Binary(b) => json!({ "$bin": hex(b) }),
+        M::Array(items) => Value::Array(items.iter().map(to_json).collect()),
+        M::Map(entries) => Value::Object(
+            entries
+                .iter()
+                .map(|(k, v)| (k.as_str().unwrap_or_default().to_string(), to_json(v)))
+                .collect(),
+        ),
+        M::Ext(..) => Value::Null,
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(text: &str) -> Vec<u8> {
+    (0..text.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&text[i..i + 2], 16).expect("hex"))
+        .collect()
+}
+
+fn meaning(bytes: &[u8]) -> Value {
+    let value = rmpv::decode::read_value(&mut &bytes[..]).expect("valid MessagePack");
+    to_json(&value)
+}
+
+struct Vector {
+    name: String,
+    kind: &'static str,
+    description: String,
+    bytes: Vec<u8>,
+}
+
+fn request(client: &str, seq: u64, op: &str) -> Request {
+    Request {
+        v: PROTOCOL_VERSION,
+        client: client.into(),
+        seq,
+        op: op.into(),
+        run: Some("demo".into()),
+        config: None,
+        embeddings: None,
+        env_ids: None,
+        state: None,
+    }
+}
+
+/// The scripted conversation: (name, what it shows, request bytes).
+fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
+    let full = WireConfig::from_config(&Config {
+        mode: litee::Mode::Ts,
+        seed: 7,
+        ..Config::new(3)
+    });
+    let rows = [1.0_f32, 0.0, 0.5, 0.0, 2.0, -1.0];
+    let mut exported = Engine::new(Config::new(2)).expect("config");
+    exported.observe(&[1.0, 2.0], None).expect("row");
+
+    let steps: Vec<(&str, &str, Request)> = vec![
+        (
+        "ping",
+        "liveness check",
+        Request {
+            run: None,
+            ..request("c1", 1, "ping")
+        },
+    ),
+        (
+        "open",
+        "creates run \"demo\": Thompson sampling, d = 3, seed 7, the other fields spelled out",
+        Request {
+            config: Some(full.clone()),
+            ..request("c1", 2, "open")
+        },
+    ),
+        (
+        "open-defaults",
+        "a second client attaches: fields left out take the contract's defaults, so this differs from \"demo\"'s config and is refused",
+        Request {
+            config: Some(WireConfig { dim: 3, ridge: None, alpha: None, mode: None, scope: None, form: None, normalize: None, seed: None }),
+            ..request("c2", 1, "open")
+        },
+    ),
+        (
+        "open-attach",
+        "attaches to an existing run without knowing its config",
+        request("c2", 2, "open"),
+    ),
+        (
+        "observe-f32",
+        "two rows [[1, 0, 0.5], [0, 2, -1]] as little-endian f32; each gets its bonus, then updates A, in order",
+        Request { embeddings: Some(Embeddings::from_f32(&rows, 3)), ..request("c1", 3, "observe") },
+    ),
+        (
+        "observe-retry",
+        "the same client and seq again (its reply was lost): the first reply is sent again, nothing is applied",
+        Request { embeddings: Some(Embeddings::from_f32(&rows, 3)), ..request("c1", 3, "observe") },
+    ),
+        (
+        "query-f64",
+        "one row [1, 0, 0.5] as f64, against the current state; only the Thompson query stream moves",
+        Request { embeddings: Some(Embeddings::from_f64(&[1.0, 0.0, 0.5], 3)), ..request("c1", 4, "query") },
+    ),
+        (
+        "observe-wrong-dim",
+        "rows of 2 values for a run of d = 3: refused, nothing changes",
+        Request {
+            embeddings: Some(Embeddings::from_f64(&[1.0, 2.0], 2)),
+            ..request("c1", 5, "observe")
+        },
+    ),
+        (
+        "end-episodes",
+        "ends the episodes of env ids 0 and 3 (changes nothing in run scope)",
+        Request {
+            env_ids: Some(vec![0, 3]),
+            ..request("c1", 6, "end_episodes")
+        },
+    ),
+        (
+        "stats",
+        "rows seen and the last batch's figures",
+        request("c1", 7, "stats"),
+    ),
+        (
+        "snapshot",
+        "writes run \"demo\"'s snapshot now",
+        request("c1", 8, "snapshot"),
+    ),
+        (
+        "import-state",
+        "creates run \"copy\" from exported bytes (a d = 2 run that observed [1, 2])",
+        Request {
+            run: Some("copy".into()),
+            state: Some(ByteBuf::from(exported.export())),
+            ..request("c1", 9, "import_state")
+        },
+    ),
+        (
+        "export-state",
+        "run \"copy\"'s whole state: versioned, checksummed bytes",
+        Request {
+            run: Some("copy".into()),
+            ..request("c1", 10, "export_state")
+        },
+    ),
+        (
+        "list-runs",
+        "every run held",
+        Request {
+            run: None,
+            ..request("c1", 11, "list_runs")
+        },
+    ),
+        (
+        "close",
+        "forgets run \"copy\" and deletes its snapshot",
+        Request {
+            run: Some("copy".into()),
+            ..request("c1", 12, "close")
+        },
+    ),
+        (
+        "unknown-run",
+        "a run that does not exist",
+        Request {
+            run: Some("nope".into()),
+            ..request("c1", 13, "stats")
+        },
+    ),
+        (
+        "unknown-op",
+        "an op that does not exist",
+        request("c1", 14, "explode"),
+    ),
+        (
+        "stale-seq",
+        "a seq older than the client's latest state-changing request",
+        Request {
+            env_ids: Some(vec![1]),
+            ..request("c1", 2, "end_episodes")
+        },
+    ),
+        (
+        "wrong-version",
+        "a protocol version this server does not speak",
+        Request {
+            v: 99,
+            ..request("c1", 15, "ping")
+        },
+    ),
+    ];
+    let mut out: Vec<(&str, &str, Vec<u8>)> = steps
+        .into_iter()
+        .map(|(name, description, request)| (name, description, encode(&request)))
+        .collect();
+    out.push((
+        "not-msgpack",
+        "bytes that are not a MessagePack map: the reply's seq is nil",
+        b"\xc1hello".to_vec(),
+    ));
+    out
+}
+
+fn play() -> Vec<Vector> {
+    let dir = std::env::temp_dir().join(format!("litee-vectors-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut service = Service::new(Settings {
+        data_dir: Some(dir.clone()),
+        ..Settings::default()
+    })
+    .expect("service");
+    let mut vectors = Vec::new();
+    for (name, description, bytes) in script() {
+        let reply = service.handle(&bytes);
+        vectors.push(Vector {
+            name: format!("{name}.request"),
+            kind: "request",
+            description: description.to_string(),
+            bytes,
+        });
+        vectors.push(Vector {
+            name: format!("{name}.reply"),
+            kind: "reply",
+            description: format!("the reply to {name}.request"),
+            bytes: reply,
+        });
+    }
+    std::fs::remove_dir_all(dir).expect("cleanup");
+    vectors
+}
+
+fn file_of(vector: &Vector) -> Value {
+    json!({
+        "name": vector.name,
+        "kind": vector.kind,
+        "description": vector.description,
+        "message": meaning(&vector.bytes),
+        "msgpack": hex(&vector.bytes),
+    })
+}
+
+#[test]
+fn vectors_match_the_encoders_decoders_and_service() {
+    let vectors = play();
+    let dir = vectors_dir();
+    let path_of =
+        |i: usize, vector: &Vector| dir.join(format!("{:02}-{}.json", i / 2 + 1, vector.name));
+    if std::env::var_os("LITEE_BLESS_VECTORS").is_some() {
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("vectors dir");
+        for (i, vector) in vectors.iter().enumerate() {
+            let text = serde_json::to_string_pretty(&file_of(vector)).expect("json") + "\n";
+            std::fs::write(path_of(i, vector), text).expect("write");
+        }
+    }
+    let stored_files = std::fs::read_dir(&dir)
+        .expect("protocol/vectors exists")
+        .count();
+    assert_eq!(stored_files, vectors.len(), "one file per message");
+    for (i, vector) in vectors.iter().enumerate() {
+        let path = path_of(i, vector);
+        let stored: Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("read")).expect("json");
+        let bytes = unhex(stored["msgpack"].as_str().expect("msgpack hex"));
+        assert_eq!(stored["name"], json!(vector.name), "{}", path.display());
+        assert_eq!(
+            bytes, vector.bytes,
+            "{}: the service or an encoder changed",
+            vector.name
+        );
+        assert_eq!(
+            stored["message"],
+            meaning(&bytes),
+            "{}: meaning and bytes disagree",
+            vector.name
+        );
+        // Typed round trip: decoding and re-encoding gives the same bytes.
+        match vector.kind {
+            "request" if vector.name != "not-msgpack.request" => {
+                let typed: Request = decode(&bytes).expect("decodes");
+                assert_eq!(encode(&typed), bytes, "{}", vector.name);
+            }
+            "reply" => {
+                let typed: Reply = decode(&bytes).expect("decodes");
+                assert_eq!(encode(&typed), bytes, "{}", vector.name);
+            }
+            _ => {}
+        }
+    }
+}
