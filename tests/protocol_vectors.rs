@@ -96,139 +96,157 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     let mut exported = Engine::new(Config::new(2)).expect("config");
     exported.observe(&[1.0, 2.0], None).expect("row");
 
-    let steps: Vec<(&str, &str, Request)> = vec![
+    let steps = [
         (
-        "ping",
-        "liveness check",
-        Request {
-            run: None,
-            ..request("c1", 1, "ping")
-        },
-    ),
+            "ping",
+            "liveness check",
+            Request {
+                run: None,
+                ..request("c1", 1, "ping")
+            },
+        ),
         (
-        "open",
-        "creates run \"demo\": Thompson sampling, d = 3, seed 7, the other fields spelled out",
-        Request {
-            config: Some(full.clone()),
-            ..request("c1", 2, "open")
-        },
-    ),
+            "open",
+            "creates run \"demo\": ts, d = 3, seed 7, every field given",
+            Request {
+                config: Some(full.clone()),
+                ..request("c1", 2, "open")
+            },
+        ),
         (
-        "open-defaults",
-        "a second client attaches: fields left out take the contract's defaults, so this differs from \"demo\"'s config and is refused",
-        Request {
-            config: Some(WireConfig { dim: 3, ridge: None, alpha: None, mode: None, scope: None, form: None, normalize: None, seed: None }),
-            ..request("c2", 1, "open")
-        },
-    ),
+            "open-defaults",
+            "omitted fields take the defaults: not demo's config, refused",
+            Request {
+                config: Some(WireConfig {
+                    dim: 3,
+                    ridge: None,
+                    alpha: None,
+                    mode: None,
+                    scope: None,
+                    form: None,
+                    normalize: None,
+                    seed: None,
+                }),
+                ..request("c2", 1, "open")
+            },
+        ),
         (
-        "open-attach",
-        "attaches to an existing run without knowing its config",
-        request("c2", 2, "open"),
-    ),
+            "open-attach",
+            "attaches to an existing run without knowing its config",
+            request("c2", 2, "open"),
+        ),
         (
-        "observe-f32",
-        "two rows [[1, 0, 0.5], [0, 2, -1]] as little-endian f32; each gets its bonus, then updates A, in order",
-        Request { embeddings: Some(Embeddings::from_f32(&rows, 3)), ..request("c1", 3, "observe") },
-    ),
+            "observe-f32",
+            "rows [[1, 0, 0.5], [0, 2, -1]] as little-endian f32, in order",
+            Request {
+                embeddings: Some(Embeddings::from_f32(&rows, 3)),
+                ..request("c1", 3, "observe")
+            },
+        ),
         (
-        "observe-retry",
-        "the same client and seq again (its reply was lost): the first reply is sent again, nothing is applied",
-        Request { embeddings: Some(Embeddings::from_f32(&rows, 3)), ..request("c1", 3, "observe") },
-    ),
+            "observe-retry",
+            "the same client and seq again: the first reply, not applied again",
+            Request {
+                embeddings: Some(Embeddings::from_f32(&rows, 3)),
+                ..request("c1", 3, "observe")
+            },
+        ),
         (
-        "query-f64",
-        "one row [1, 0, 0.5] as f64, against the current state; only the Thompson query stream moves",
-        Request { embeddings: Some(Embeddings::from_f64(&[1.0, 0.0, 0.5], 3)), ..request("c1", 4, "query") },
-    ),
+            "query-f64",
+            "row [1, 0, 0.5] as f64; only the Thompson query stream moves",
+            Request {
+                embeddings: Some(Embeddings::from_f64(&[1.0, 0.0, 0.5], 3)),
+                ..request("c1", 4, "query")
+            },
+        ),
         (
-        "observe-wrong-dim",
-        "rows of 2 values for a run of d = 3: refused, nothing changes",
-        Request {
-            embeddings: Some(Embeddings::from_f64(&[1.0, 2.0], 2)),
-            ..request("c1", 5, "observe")
-        },
-    ),
+            "observe-wrong-dim",
+            "rows of 2 values for a run of d = 3: refused, nothing changes",
+            Request {
+                embeddings: Some(Embeddings::from_f64(&[1.0, 2.0], 2)),
+                ..request("c1", 5, "observe")
+            },
+        ),
         (
-        "end-episodes",
-        "ends the episodes of env ids 0 and 3 (changes nothing in run scope)",
-        Request {
-            env_ids: Some(vec![0, 3]),
-            ..request("c1", 6, "end_episodes")
-        },
-    ),
+            "end-episodes",
+            "ends the episodes of env ids 0 and 3 (changes nothing in run scope)",
+            Request {
+                env_ids: Some(vec![0, 3]),
+                ..request("c1", 6, "end_episodes")
+            },
+        ),
         (
-        "stats",
-        "rows seen and the last batch's figures",
-        request("c1", 7, "stats"),
-    ),
+            "stats",
+            "rows seen and the last batch's figures",
+            request("c1", 7, "stats"),
+        ),
         (
-        "snapshot",
-        "writes run \"demo\"'s snapshot now",
-        request("c1", 8, "snapshot"),
-    ),
+            "snapshot",
+            "writes run \"demo\"'s snapshot now",
+            request("c1", 8, "snapshot"),
+        ),
         (
-        "import-state",
-        "creates run \"copy\" from exported bytes (a d = 2 run that observed [1, 2])",
-        Request {
-            run: Some("copy".into()),
-            state: Some(ByteBuf::from(exported.export())),
-            ..request("c1", 9, "import_state")
-        },
-    ),
+            "import-state",
+            "creates run \"copy\" from the state of a d = 2 run that saw [1, 2]",
+            Request {
+                run: Some("copy".into()),
+                state: Some(ByteBuf::from(exported.export())),
+                ..request("c1", 9, "import_state")
+            },
+        ),
         (
-        "export-state",
-        "run \"copy\"'s whole state: versioned, checksummed bytes",
-        Request {
-            run: Some("copy".into()),
-            ..request("c1", 10, "export_state")
-        },
-    ),
+            "export-state",
+            "run \"copy\"'s whole state: versioned, checksummed bytes",
+            Request {
+                run: Some("copy".into()),
+                ..request("c1", 10, "export_state")
+            },
+        ),
         (
-        "list-runs",
-        "every run held",
-        Request {
-            run: None,
-            ..request("c1", 11, "list_runs")
-        },
-    ),
+            "list-runs",
+            "every run held",
+            Request {
+                run: None,
+                ..request("c1", 11, "list_runs")
+            },
+        ),
         (
-        "close",
-        "forgets run \"copy\" and deletes its snapshot",
-        Request {
-            run: Some("copy".into()),
-            ..request("c1", 12, "close")
-        },
-    ),
+            "close",
+            "forgets run \"copy\" and deletes its snapshot",
+            Request {
+                run: Some("copy".into()),
+                ..request("c1", 12, "close")
+            },
+        ),
         (
-        "unknown-run",
-        "a run that does not exist",
-        Request {
-            run: Some("nope".into()),
-            ..request("c1", 13, "stats")
-        },
-    ),
+            "unknown-run",
+            "a run that does not exist",
+            Request {
+                run: Some("nope".into()),
+                ..request("c1", 13, "stats")
+            },
+        ),
         (
-        "unknown-op",
-        "an op that does not exist",
-        request("c1", 14, "explode"),
-    ),
+            "unknown-op",
+            "an op that does not exist",
+            request("c1", 14, "explode"),
+        ),
         (
-        "stale-seq",
-        "a seq older than the client's latest state-changing request",
-        Request {
-            env_ids: Some(vec![1]),
-            ..request("c1", 2, "end_episodes")
-        },
-    ),
+            "stale-seq",
+            "a seq older than the client's latest state-changing request",
+            Request {
+                env_ids: Some(vec![1]),
+                ..request("c1", 2, "end_episodes")
+            },
+        ),
         (
-        "wrong-version",
-        "a protocol version this server does not speak",
-        Request {
-            v: 99,
-            ..request("c1", 15, "ping")
-        },
-    ),
+            "wrong-version",
+            "a protocol version this server does not speak",
+            Request {
+                v: 99,
+                ..request("c1", 15, "ping")
+            },
+        ),
     ];
     let mut out: Vec<(&str, &str, Vec<u8>)> = steps
         .into_iter()
