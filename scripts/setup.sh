@@ -21,6 +21,8 @@ if [ ! -f "$stamp" ] || ! cmp -s requirements-dev.txt "$stamp"; then
   .venv/bin/python -m pip install --quiet -r requirements-dev.txt
   cp requirements-dev.txt "$stamp"
 fi
-# maturin rebuilds only when the Rust or Python sources changed.
+# The sidecar binary (target/release/litee-server) and the Python package;
+# both rebuild only when the Rust or Python sources changed.
+cargo build --release --quiet --bin litee-server
 (cd python_client && VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH" maturin develop --release --quiet)
 echo "setup: ready (.venv with litee $(.venv/bin/python -c 'import litee; print(litee.__version__)'))"

@@ -125,6 +125,7 @@ impl Runs {
                 requested: Box::new(config),
             });
         }
+        config.validate()?;
         self.check_room(&config)?;
         self.runs.insert(name.to_string(), Engine::new(config)?);
         Ok(Opened::Created)
@@ -143,14 +144,14 @@ impl Runs {
     }
 
     fn check_room(&self, config: &Config) -> Result<(), RunError> {
-        if self.runs.len() >= self.limits.max_runs {
-            return Err(RunError::TooManyRuns(self.limits.max_runs));
-        }
         if config.dim > self.limits.max_dim {
             return Err(RunError::DimTooLarge {
                 dim: config.dim,
                 limit: self.limits.max_dim,
             });
+        }
+        if self.runs.len() >= self.limits.max_runs {
+            return Err(RunError::TooManyRuns(self.limits.max_runs));
         }
         Ok(())
     }

@@ -1,0 +1,80 @@
+"""Starting and stopping real litee-server processes for the tests."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+BINARY = Path(os.environ.get("LITEE_SERVER", ROOT / "target" / "release" / "litee-server"))
+
+
+class Server:
+    """One litee-server process; its log is collected in `log`.
+
+    `command` defaults to the built binary; `python -m litee serve` works too.
+    The endpoints it really listens on (a `*` port resolved) are in
+    `endpoints`, in the order given.
+    """
+
+    def __init__(self, *args: str, command: list[str] | None = None) -> None:
+        if command is None:
+            if not BINARY.exists():
+                raise FileNotFoundError(f"{BINARY} is missing: run scripts/setup.sh (it builds litee-server)")
+            command = [str(BINARY)]
+        self.args = list(args)
+        self.command = command
+        self.log: list[str] = []
+        self.endpoints: list[str] = []
+        self.process = subprocess.Popen(
+            [*command, *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+        )
+        ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, args=(ready,), daemon=True)
+        self._reader.start()
+        if not ready.wait(30) or self.process.poll() is not None:
+            self.process.kill()
+            raise RuntimeError("litee-server did not start:\n" + "\n".join(self.log))
+
+    def _read(self, ready: threading.Event) -> None:
+        for line in self.process.stderr:
+            self.log.append(line.rstrip("\n"))
+            found = re.search(r"listening endpoint=(\S+)", line)
+            if found:
+                self.endpoints.append(found.group(1))
+            if " ready " in line or line.rstrip().endswith(" ready"):
+                ready.set()
+        ready.set()
+
+    @property
+    def address(self) -> str:
+        return self.endpoints[0]
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30) -> int:
+        """Sends `sig` and waits for the exit; returns the exit code."""
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+        code = self.process.wait(timeout)
+        self._reader.join(5)
+        return code
+
+    def logged(self, text: str) -> bool:
+        return any(text in line for line in self.log)
+
+    def __enter__(self) -> Server:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait(10)
+
+
+def python_serve() -> list[str]:
+    """The command that runs the server from the installed wheel."""
+    return [sys.executable, "-m", "litee", "serve"]

@@ -1,0 +1,388 @@
+"""The sidecar backend against real litee-server processes over real sockets."""
+
+import multiprocessing
+import os
+import pickle
+import signal
+import threading
+import time
+
+import gymnasium as gym
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+import litee
+from litee._client import RemoteEngine, encode_embeddings, encode_request
+from litee.wrappers import VectorLiteeBonus
+
+from sidecar import Server, python_serve
+
+D = 8
+
+
+@pytest.fixture
+def server(tmp_path):
+    with Server("--bind", "tcp://127.0.0.1:*", "--bind", f"ipc://{tmp_path}/litee.sock") as running:
+        yield running
+
+
+def same(a, b):
+    return all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def rows(rng, count, d=D, dtype=np.float64):
+    return rng.standard_normal((count, d)).astype(dtype)
+
+
+@pytest.mark.parametrize("mode", ["ucb", "ts"])
+@pytest.mark.parametrize("scope", ["run", "episode"])
+@pytest.mark.parametrize("transport", ["ipc", "tcp"])
+def test_sidecar_is_bit_identical_to_embedded(server, mode, scope, transport):
+    address = next(e for e in server.endpoints if e.startswith(transport))
+    config = dict(mode=mode, scope=scope, normalize="std", seed=11, alpha=0.3)
+    remote = litee.Bonus(D, backend=address, run=f"same-{mode}-{scope}", **config)
+    local = litee.Bonus(D, **config)
+    rng = np.random.default_rng(5)
+    for step in range(1500):
+        batch = rows(rng, 4, dtype=np.float32 if step % 2 else np.float64)
+        ids = np.arange(4)
+        assert same(remote.observe(batch, ids), local.observe(batch, ids)), step
+        if step % 10 == 0:
+            probe = rows(rng, 2)
+            assert same(remote.query(probe, [0, 1]), local.query(probe, [0, 1]))
+        if step % 37 == 0:
+            remote.end_episodes([step % 4])
+            local.end_episodes([step % 4])
+    assert remote.stats() == local.stats()
+    assert remote.state_dict()["state"] == local.state_dict()["state"]
+    assert remote.config == local.config
+
+
+def _worker(bonus, seed, batches, queue):
+    """Observes its own rows on a shared run; reports each batch with the run's row count after it."""
+    rng = np.random.default_rng(seed)
+    engine = bonus._engine
+    out = []
+    for _ in range(batches):
+        batch = rows(rng, 3)
+        reply = engine.call("observe", embeddings=encode_embeddings(batch))
+        out.append((reply["rows"], batch, np.frombuffer(reply["variance"], "<f8").copy()))
+    queue.put(out)
+
+
+def test_eight_processes_share_one_run_in_the_servers_order(server):
+    shared = litee.Bonus(D, backend=server.address, run="shared", mode="ts", seed=3)
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    workers = [context.Process(target=_worker, args=(shared, seed, 40, queue)) for seed in range(8)]
+    for w in workers:
+        w.start()
+    applied = [item for _ in workers for item in queue.get(timeout=120)]
+    for w in workers:
+        w.join(60)
+        assert w.exitcode == 0
+    assert shared.stats()["rows"] == 8 * 40 * 3
+    # Replaying every batch in the server's order (by the row count each reply
+    # reported) reproduces each client's variances and the whole state.
+    replica = litee.Bonus(D, mode="ts", seed=3)
+    applied.sort(key=lambda item: item[0])
+    assert [item[0] for item in applied] == list(range(3, 8 * 40 * 3 + 1, 3))
+    for _, batch, variance in applied:
+        assert np.array_equal(replica.observe(batch).variance, variance)
+    assert replica.state_dict()["state"] == shared.state_dict()["state"]
+
+
+def test_a_retry_after_a_lost_reply_is_applied_once(tmp_path):
+    with Server("--bind", f"ipc://{tmp_path}/r.sock", "--log-level", "debug") as server:
+        _retry_once(server)
+        assert server.logged("retry answered with its first reply")
+
+
+def _retry_once(server):
+    bonus = litee.Bonus(D, backend=server.address, run="retried", timeout=0.3, retries=10)
+    batch = rows(np.random.default_rng(0), 5)
+    os.kill(server.process.pid, signal.SIGSTOP)  # the first tries go unanswered
+    result = {}
+    caller = threading.Thread(target=lambda: result.update(out=bonus.observe(batch)))
+    caller.start()
+    time.sleep(1.0)
+    os.kill(server.process.pid, signal.SIGCONT)
+    caller.join(10)
+    assert bonus.stats()["rows"] == 5
+    assert same(result["out"], litee.Bonus(D).observe(batch))
+
+
+def test_the_same_seq_twice_gets_the_same_reply_bytes(server):
+    litee.Bonus(D, backend=server.address, run="raw")
+    socket = zmq.Context.instance().socket(zmq.DEALER)
+    socket.connect(server.address)
+    request = encode_request("raw-client", 1, "observe", run="raw", embeddings=encode_embeddings(np.ones((2, D))))
+    replies = []
+    for _ in range(2):
+        socket.send(request)
+        assert socket.poll(5000)
+        replies.append(socket.recv())
+    assert replies[0] == replies[1]
+    assert msgpack.unpackb(replies[0])["rows"] == 2
+    socket.close(0)
+
+
+def test_req_sockets_work_too(server):
+    socket = zmq.Context.instance().socket(zmq.REQ)
+    socket.connect(server.address)
+    socket.send(encode_request("req-client", 1, "ping"))
+    assert socket.poll(5000)
+    reply = msgpack.unpackb(socket.recv())
+    assert reply["ok"] and reply["server"].startswith("litee-server ")
+    socket.close(0)
+
+
+def bad_requests():
+    """(what, request bytes, expected code): one of every kind of bad input."""
+
+    def req(op, **fields):
+        return encode_request("bad-client", next(seq), op, **fields)
+
+    seq = iter(range(1000, 10**6))
+    nan = np.ones((1, D))
+    nan[0, 3] = np.nan
+    inf = np.ones((1, D))
+    inf[0, 0] = np.inf
+    good = encode_embeddings(np.ones((1, D)))
+    too_many_rows = encode_embeddings(np.ones((101, D), np.float32))
+    config = {"dim": D, "ridge": 1.0, "alpha": 0.1, "mode": "ucb", "scope": "run", "form": "sqrt", "normalize": "none"}
+    return [
+        ("not msgpack", b"\xc1\xc1\xc1", "bad_request"),
+        ("not a map", msgpack.packb([1, 2, 3]), "bad_request"),
+        ("no header", msgpack.packb({"op": "ping"}), "bad_request"),
+        ("wrong version", msgpack.packb({"v": 2, "client": "x", "seq": 1, "op": "ping"}), "unsupported_version"),
+        ("unknown op", req("explode", run="victim"), "unknown_op"),
+        ("field of the wrong type", msgpack.packb({"v": 1, "client": "x", "seq": 5, "op": "observe", "run": 7}), "bad_request"),
+        ("missing embeddings", req("observe", run="victim"), "bad_request"),
+        ("wrong dim", req("observe", run="victim", embeddings=encode_embeddings(np.ones((2, D + 1)))), "wrong_dim"),
+        ("NaN", req("observe", run="victim", embeddings=encode_embeddings(nan)), "non_finite"),
+        ("Inf", req("observe", run="victim", embeddings=encode_embeddings(inf)), "non_finite"),
+        ("empty batch", req("observe", run="victim", embeddings=encode_embeddings(np.ones((0, D)))), "empty_batch"),
+        ("bad dtype", req("observe", run="victim", embeddings={**good, "dtype": "i8"}), "bad_embeddings"),
+        ("short data", req("observe", run="victim", embeddings={**good, "shape": [2, D]}), "bad_embeddings"),
+        ("batch too large", req("observe", run="victim", embeddings=too_many_rows), "batch_too_large"),
+        ("oversized message", req("observe", run="victim", embeddings=encode_embeddings(np.ones((200, D)))), "message_too_large"),
+        ("unknown run", req("observe", run="nobody", embeddings=good), "unknown_run"),
+        ("bad run name", req("open", run="../etc", config=config), "bad_run_name"),
+        ("invalid config", req("open", run="other", config={**config, "ridge": -1.0}), "invalid_config"),
+        ("unknown mode", req("open", run="other", config={**config, "mode": "greedy"}), "invalid_config"),
+        ("dim over the limit", req("open", run="other", config={**config, "dim": 4096}), "dim_too_large"),
+        ("config mismatch", req("open", run="victim", config={**config, "alpha": 0.9}), "config_mismatch"),
+        ("too many runs", req("open", run="third", config=config), "too_many_runs"),
+        ("env ids of the wrong length", req("observe", run="victim", embeddings=good, env_ids=[1, 2]), "bad_env_ids"),
+        ("too many envs", req("observe", run="episodic", embeddings=encode_embeddings(np.ones((9, D))), env_ids=list(range(9))), "too_many_envs"),
+        ("garbage state", req("import_state", run="victim", state=b"LITEE\x00garbage"), "invalid_state"),
+        ("snapshot without a data dir", req("snapshot"), "no_data_dir"),
+    ]
+
+
+def test_every_kind_of_bad_input_is_answered_and_changes_nothing(tmp_path):
+    limits = ["--max-runs", "3", "--max-dim", "1024", "--max-batch", "100", "--max-message-bytes", "8000", "--max-envs", "8"]
+    with Server("--bind", "tcp://127.0.0.1:*", *limits) as server:
+        victim = litee.Bonus(D, backend=server.address, run="victim")
+        episodic = litee.Bonus(D, backend=server.address, run="episodic", scope="episode")
+        bystander = litee.Bonus(D, backend=server.address, run="bystander", mode="ts", seed=2)
+        replica = litee.Bonus(D, mode="ts", seed=2)
+        rng = np.random.default_rng(1)
+        socket = zmq.Context.instance().socket(zmq.DEALER)
+        socket.connect(server.address)
+        for what, request, code in bad_requests():
+            before = [victim.state_dict()["state"], episodic.state_dict()["state"]]
+            socket.send(request)
+            assert socket.poll(5000), what
+            reply = msgpack.unpackb(socket.recv())
+            assert reply["ok"] is False, what
+            assert reply["error"]["code"] == code, (what, reply["error"])
+            assert reply["error"]["message"], what
+            assert [victim.state_dict()["state"], episodic.state_dict()["state"]] == before, what
+            batch = rows(rng, 2)
+            assert same(bystander.observe(batch), replica.observe(batch)), what
+        assert server.process.poll() is None
+        runs = {run["name"] for run in msgpack.unpackb(_raw(server.address, "list_runs"))["runs"]}
+        assert runs == {"victim", "episodic", "bystander"}
+        socket.close(0)
+
+
+def _raw(address, op, **fields):
+    socket = zmq.Context.instance().socket(zmq.DEALER)
+    socket.connect(address)
+    socket.send(encode_request("raw", 1, op, **fields))
+    assert socket.poll(5000)
+    reply = socket.recv()
+    socket.close(0)
+    return reply
+
+
+def test_errors_reach_the_client_as_lite_errors_with_codes(server):
+    bonus = litee.Bonus(D, backend=server.address, run="errors")
+    with pytest.raises(litee.LiteeError, match="expected rows of 8") as caught:
+        bonus.observe(np.ones((2, 3)))
+    assert caught.value.code == "wrong_dim"
+    with pytest.raises(litee.LiteeError, match="alpha=0.5") as caught:
+        litee.Bonus(D, alpha=0.5, backend=server.address, run="errors")
+    assert caught.value.code == "config_mismatch"
+    with pytest.raises(litee.LiteeError, match="unknown run"):
+        litee.Bonus.attach(server.address, "missing")
+    assert bonus.stats()["rows"] == 0
+
+
+def test_no_server_is_a_clear_error(tmp_path):
+    started = time.monotonic()
+    with pytest.raises(litee.ServerUnavailable, match="no reply from litee-server .* after 2 tries"):
+        litee.Bonus(D, backend=f"ipc://{tmp_path}/nobody.sock", run="x", timeout=0.2, retries=1)
+    assert time.monotonic() - started < 5
+    with pytest.raises(litee.LiteeError, match="backend must be"):
+        litee.Bonus(D, backend="http://localhost", run="x")
+    with pytest.raises(litee.LiteeError, match="needs a run name"):
+        litee.Bonus(D, backend="tcp://127.0.0.1:5555")
+
+
+def test_sigterm_then_restart_loses_nothing(tmp_path):
+    data = tmp_path / "data"
+    args = ["--bind", f"ipc://{tmp_path}/s.sock", "--data-dir", str(data), "--snapshot-every", "1h"]
+    local = litee.Bonus(D, mode="ts", scope="episode", seed=4)
+    rng = np.random.default_rng(2)
+    with Server(*args) as server:
+        remote = litee.Bonus(D, mode="ts", scope="episode", seed=4, backend=server.address, run="kept")
+        for _ in range(300):
+            batch = rows(rng, 3)
+            remote.observe(batch, [0, 1, 2])
+            local.observe(batch, [0, 1, 2])
+        remote.end_episodes([1])
+        local.end_episodes([1])
+        remote.query(batch, [0, 1, 2])
+        local.query(batch, [0, 1, 2])
+        assert server.stop(signal.SIGTERM) == 0
+        assert server.logged("stopped saved=1")
+    with Server(*args) as server:
+        assert server.logged("run restored run=kept rows=900")
+        remote = litee.Bonus.attach(server.address, "kept")
+        assert remote.state_dict()["state"] == local.state_dict()["state"]
+        batch = rows(rng, 3)
+        assert same(remote.observe(batch, [0, 1, 2]), local.observe(batch, [0, 1, 2]))
+
+
+def test_kill_9_restores_the_last_snapshot(tmp_path):
+    data = tmp_path / "data"
+    args = ["--bind", f"ipc://{tmp_path}/k.sock", "--data-dir", str(data), "--snapshot-every", "100rows"]
+    rng = np.random.default_rng(3)
+    with Server(*args) as server:
+        remote = litee.Bonus(D, backend=server.address, run="crashy")
+        for _ in range(25):
+            remote.observe(rows(rng, 4))  # the 100th row triggers a snapshot
+        saved = remote.state_dict()["state"]
+        for _ in range(5):
+            remote.observe(rows(rng, 4))  # 20 rows after it, lost in the crash
+        assert remote.stats()["rows"] == 120
+        server.stop(signal.SIGKILL)
+    with Server(*args) as server:
+        back = litee.Bonus.attach(server.address, "crashy")
+        assert back.state_dict()["state"] == saved
+
+
+def test_periodic_and_requested_snapshots(tmp_path):
+    data = tmp_path / "data"
+    args = ["--bind", f"ipc://{tmp_path}/p.sock", "--data-dir", str(data), "--snapshot-every", "1s"]
+    with Server(*args) as server:
+        remote = litee.Bonus(D, backend=server.address, run="ticking")
+        remote.observe(np.ones((7, D)))
+        time.sleep(2.5)
+        server.stop(signal.SIGKILL)
+    with Server(*args) as server:
+        remote = litee.Bonus.attach(server.address, "ticking")
+        assert remote.stats()["rows"] == 7
+        remote.observe(np.ones((3, D)))
+        remote._engine.snapshot()
+        server.stop(signal.SIGKILL)
+    with Server(*args) as server:
+        assert litee.Bonus.attach(server.address, "ticking").stats()["rows"] == 10
+
+
+def test_a_corrupt_snapshot_is_set_aside(tmp_path):
+    data = tmp_path / "data"
+    args = ["--bind", f"ipc://{tmp_path}/c.sock", "--data-dir", str(data)]
+    with Server(*args) as server:
+        for name in ("good", "bad"):
+            litee.Bonus(D, backend=server.address, run=name).observe(np.ones((2, D)))
+        assert server.stop() == 0
+    snapshot = data / "bad.litee"
+    damaged = bytearray(snapshot.read_bytes())
+    damaged[len(damaged) // 2] ^= 0xFF
+    snapshot.write_bytes(bytes(damaged))
+    with Server(*args) as server:
+        assert server.logged("snapshot set aside")
+        assert (data / "bad.litee.corrupt").exists() and not snapshot.exists()
+        assert litee.Bonus.attach(server.address, "good").stats()["rows"] == 2
+        with pytest.raises(litee.LiteeError, match="unknown run"):
+            litee.Bonus.attach(server.address, "bad")
+        litee.Bonus(D, backend=server.address, run="bad")  # the name is free again
+
+
+def test_close_forgets_the_run_and_its_snapshot(tmp_path):
+    data = tmp_path / "data"
+    with Server("--bind", f"ipc://{tmp_path}/x.sock", "--data-dir", str(data)) as server:
+        bonus = litee.Bonus(D, backend=server.address, run="brief")
+        bonus._engine.snapshot()
+        assert (data / "brief.litee").exists()
+        bonus._engine.call("close")
+        assert not (data / "brief.litee").exists()
+        with pytest.raises(litee.LiteeError, match="unknown run"):
+            bonus.stats()
+
+
+def test_python_m_litee_serve_runs_the_same_server(tmp_path):
+    address = f"ipc://{tmp_path}/py.sock"
+    with Server("--bind", address, "--data-dir", str(tmp_path / "data"), command=python_serve()) as server:
+        bonus = litee.Bonus(D, backend=address, run="from-python")
+        assert same(bonus.observe(np.eye(D)), litee.Bonus(D).observe(np.eye(D)))
+        assert server.stop(signal.SIGTERM) == 0
+        assert (tmp_path / "data" / "from-python.litee").exists()
+
+
+def test_context_manager_pickling_and_state_dict(server):
+    with litee.Bonus(D, backend=server.address, run="ctx") as bonus:
+        bonus.observe(np.ones((3, D)))
+        clone = pickle.loads(pickle.dumps(bonus))
+        assert clone.run == "ctx" and clone.backend == server.address
+        assert clone.stats()["rows"] == 3
+        state = bonus.state_dict()
+    embedded = litee.Bonus(1)
+    embedded.load_state_dict(state)
+    assert embedded.stats()["rows"] == 3
+    # The connection was closed; using the object again reconnects.
+    assert bonus.stats()["rows"] == 3
+    restored = litee.Bonus(D, backend=server.address, run="ctx-copy")
+    restored.load_state_dict(state)
+    assert restored.state_dict()["state"] == state["state"]
+
+
+def test_vector_wrapper_sends_one_observe_per_vector_step(server):
+    envs = SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 4, autoreset_mode=AutoresetMode.NEXT_STEP)
+    w = np.random.default_rng(0).standard_normal((4, D))
+    bonus = litee.Bonus(D, scope="episode", backend=server.address, run="vector")
+    env = VectorLiteeBonus(envs, lambda obs: np.tanh(obs @ w), bonus)
+    local_env = VectorLiteeBonus(
+        SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 4, autoreset_mode=AutoresetMode.NEXT_STEP),
+        lambda obs: np.tanh(obs @ w),
+        litee.Bonus(D, scope="episode"),
+    )
+    env.reset(seed=3)
+    local_env.reset(seed=3)
+    env.action_space.seed(3)
+    observed_steps = 0
+    for _ in range(300):
+        actions = env.action_space.sample()
+        _, reward, _, _, info = env.step(actions)
+        _, local_reward, _, _, _ = local_env.step(actions)
+        assert np.array_equal(reward, local_reward)
+        observed_steps += bool(info["_litee_bonus"].any())
+    runs = msgpack.unpackb(_raw(server.address, "list_runs"))["runs"]
+    assert next(r for r in runs if r["name"] == "vector")["batches"] == observed_steps
