@@ -108,7 +108,7 @@ class Bonus:
 
     @property
     def backend(self) -> str:
-        """"embedded", or the server's address."""
+        """Where the engine runs: "embedded", or the server's address."""
         return getattr(self._engine, "address", EMBEDDED)
 
     @property

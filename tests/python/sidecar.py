@@ -31,9 +31,7 @@ class Server:
         self.command = command
         self.log: list[str] = []
         self.endpoints: list[str] = []
-        self.process = subprocess.Popen(
-            [*command, *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
-        )
+        self.process = subprocess.Popen([*command, *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
         ready = threading.Event()
         self._reader = threading.Thread(target=self._read, args=(ready,), daemon=True)
         self._reader.start()

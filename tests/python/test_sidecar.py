@@ -15,7 +15,7 @@ import zmq
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import litee
-from litee._client import RemoteEngine, encode_embeddings, encode_request
+from litee._client import encode_embeddings, encode_request
 from litee.wrappers import VectorLiteeBonus
 
 from sidecar import Server, python_serve
@@ -160,7 +160,11 @@ def bad_requests():
         ("no header", msgpack.packb({"op": "ping"}), "bad_request"),
         ("wrong version", msgpack.packb({"v": 2, "client": "x", "seq": 1, "op": "ping"}), "unsupported_version"),
         ("unknown op", req("explode", run="victim"), "unknown_op"),
-        ("field of the wrong type", msgpack.packb({"v": 1, "client": "x", "seq": 5, "op": "observe", "run": 7}), "bad_request"),
+        (
+            "field of the wrong type",
+            msgpack.packb({"v": 1, "client": "x", "seq": 5, "op": "observe", "run": 7}),
+            "bad_request",
+        ),
         ("missing embeddings", req("observe", run="victim"), "bad_request"),
         ("wrong dim", req("observe", run="victim", embeddings=encode_embeddings(np.ones((2, D + 1)))), "wrong_dim"),
         ("NaN", req("observe", run="victim", embeddings=encode_embeddings(nan)), "non_finite"),
@@ -169,7 +173,11 @@ def bad_requests():
         ("bad dtype", req("observe", run="victim", embeddings={**good, "dtype": "i8"}), "bad_embeddings"),
         ("short data", req("observe", run="victim", embeddings={**good, "shape": [2, D]}), "bad_embeddings"),
         ("batch too large", req("observe", run="victim", embeddings=too_many_rows), "batch_too_large"),
-        ("oversized message", req("observe", run="victim", embeddings=encode_embeddings(np.ones((200, D)))), "message_too_large"),
+        (
+            "oversized message",
+            req("observe", run="victim", embeddings=encode_embeddings(np.ones((200, D)))),
+            "message_too_large",
+        ),
         ("unknown run", req("observe", run="nobody", embeddings=good), "unknown_run"),
         ("bad run name", req("open", run="../etc", config=config), "bad_run_name"),
         ("invalid config", req("open", run="other", config={**config, "ridge": -1.0}), "invalid_config"),
@@ -178,14 +186,18 @@ def bad_requests():
         ("config mismatch", req("open", run="victim", config={**config, "alpha": 0.9}), "config_mismatch"),
         ("too many runs", req("open", run="third", config=config), "too_many_runs"),
         ("env ids of the wrong length", req("observe", run="victim", embeddings=good, env_ids=[1, 2]), "bad_env_ids"),
-        ("too many envs", req("observe", run="episodic", embeddings=encode_embeddings(np.ones((9, D))), env_ids=list(range(9))), "too_many_envs"),
+        (
+            "too many envs",
+            req("observe", run="episodic", embeddings=encode_embeddings(np.ones((9, D))), env_ids=list(range(9))),
+            "too_many_envs",
+        ),
         ("garbage state", req("import_state", run="victim", state=b"LITEE\x00garbage"), "invalid_state"),
         ("snapshot without a data dir", req("snapshot"), "no_data_dir"),
     ]
 
 
 def test_every_kind_of_bad_input_is_answered_and_changes_nothing(tmp_path):
-    limits = ["--max-runs", "3", "--max-dim", "1024", "--max-batch", "100", "--max-message-bytes", "8000", "--max-envs", "8"]
+    limits = "--max-runs=3 --max-dim=1024 --max-batch=100 --max-message-bytes=8000 --max-envs=8".split()
     with Server("--bind", "tcp://127.0.0.1:*", *limits) as server:
         victim = litee.Bonus(D, backend=server.address, run="victim")
         episodic = litee.Bonus(D, backend=server.address, run="episodic", scope="episode")

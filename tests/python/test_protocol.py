@@ -1,0 +1,66 @@
+"""protocol/vectors/, checked byte for byte against the Python client's encoders and decoders."""
+
+import json
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from litee._client import CONFIG_FIELDS, decode_arrays, encode_config, encode_embeddings, encode_request
+
+VECTORS = sorted((Path(__file__).resolve().parents[2] / "protocol" / "vectors").glob("*.json"))
+
+
+def as_json(value):
+    """A decoded MessagePack value in the vectors' JSON form (bin as {"$bin": hex}), key order kept."""
+    if isinstance(value, bytes):
+        return {"$bin": value.hex()}
+    if isinstance(value, dict):
+        return [(key, as_json(item)) for key, item in value.items()]
+    if isinstance(value, list):
+        return [as_json(item) for item in value]
+    return value
+
+
+def ordered(value):
+    """The JSON meaning with maps as key-ordered pair lists, to compare order too."""
+    if isinstance(value, dict) and set(value) != {"$bin"}:
+        return [(key, ordered(item)) for key, item in value.items()]
+    if isinstance(value, list):
+        return [ordered(item) for item in value]
+    return value
+
+
+def test_there_is_a_vector_for_every_op():
+    messages = [json.loads(p.read_text())["message"] for p in VECTORS if ".request" in p.name]
+    ops = {m["op"] for m in messages if m}
+    assert {"ping", "open", "observe", "query", "end_episodes", "stats", "snapshot"} <= ops
+    assert {"export_state", "import_state", "close", "list_runs"} <= ops
+
+
+@pytest.mark.parametrize("path", VECTORS, ids=lambda p: p.stem)
+def test_vector(path):
+    vector = json.loads(path.read_text())
+    raw = bytes.fromhex(vector["msgpack"])
+    if vector["name"] == "not-msgpack.request":
+        with pytest.raises(ValueError):
+            msgpack.unpackb(raw)
+        return
+    message = msgpack.unpackb(raw, raw=False)
+    assert as_json(message) == ordered(vector["message"])
+    # Python's MessagePack writer gives the same bytes for the same meaning.
+    assert msgpack.packb(message, use_bin_type=True) == raw
+    if vector["kind"] == "request" and message["v"] == 1:
+        fields = {k: v for k, v in message.items() if k not in ("v", "client", "seq", "op")}
+        assert encode_request(message["client"], message["seq"], message["op"], **fields) == raw
+        if "embeddings" in message:
+            emb = message["embeddings"]
+            values = np.frombuffer(emb["data"], "<f4" if emb["dtype"] == "f32" else "<f8").reshape(emb["shape"])
+            assert encode_embeddings(values) == emb
+        if set(message.get("config", {})) == set(CONFIG_FIELDS):
+            assert encode_config(message["config"]) == message["config"]
+    elif "variance" in message:
+        variance, bonus, reward = decode_arrays(message)
+        assert variance.shape == bonus.shape == reward.shape == (len(message["variance"]) // 8,)
+        assert np.all(variance > 0)
