@@ -38,7 +38,9 @@ def encode_embeddings(embeddings: np.ndarray) -> dict[str, Any]:
     rows = embeddings.reshape(1, -1) if embeddings.ndim == 1 else embeddings
     dtype = "<f4" if rows.dtype == np.float32 else "<f8"
     data = np.ascontiguousarray(rows, dtype=dtype)
-    return {"dtype": "f32" if dtype == "<f4" else "f64", "shape": list(data.shape), "data": data.tobytes()}
+    # A flat view of the array's own buffer: MessagePack writes it as bin without a copy.
+    flat = memoryview(data.reshape(-1).view(np.uint8))
+    return {"dtype": "f32" if dtype == "<f4" else "f64", "shape": list(data.shape), "data": flat}
 
 
 def encode_request(client: str, seq: int, op: str, **fields: Any) -> bytes:
@@ -89,6 +91,8 @@ class RemoteEngine:
     def _connect(self) -> zmq.Socket:
         socket = zmq.Context.instance().socket(zmq.DEALER)
         socket.setsockopt(zmq.LINGER, 0)
+        # A blocking receive with a timeout answers sooner than poll + recv.
+        socket.setsockopt(zmq.RCVTIMEO, max(1, round(self.timeout * 1000)))
         socket.connect(self.address)
         return socket
 
@@ -109,7 +113,7 @@ class RemoteEngine:
             for _ in range(self.retries + 1):
                 if self._socket is None:
                     self._socket = self._connect()
-                self._socket.send(payload)
+                self._socket.send(payload, copy=False)
                 reply = self._await(self._seq)
                 if reply is not None:
                     break
@@ -130,13 +134,15 @@ class RemoteEngine:
     def _await(self, seq: int) -> dict[str, Any] | None:
         """The reply to `seq`, skipping late replies to earlier tries; None on timeout."""
         deadline = time.monotonic() + self.timeout
-        while (remaining := deadline - time.monotonic()) > 0:
-            if not self._socket.poll(remaining * 1000):
+        while True:
+            try:
+                reply = msgpack.unpackb(self._socket.recv(), raw=False)
+            except zmq.Again:
                 return None
-            reply = msgpack.unpackb(self._socket.recv(), raw=False)
             if isinstance(reply, dict) and reply.get("seq") == seq:
                 return reply
-        return None
+            if time.monotonic() > deadline:
+                return None
 
     def observe(self, embeddings: np.ndarray, env_ids: np.ndarray | None = None):
         return self._bonuses("observe", embeddings, env_ids)

@@ -13,12 +13,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use tracing::{debug, error, info, warn};
+use tracing::{debug, error, info};
 
 use crate::service::Service;
 use cli::{Args, LogFormat, LogLevel};
 
-/// The longest the loop sleeps before looking at the stop flag again.
+/// The longest the loop waits for a request before looking at the stop flag
+/// and the snapshot clock again.
 const POLL: Duration = Duration::from_millis(100);
 
 /// Runs `litee-server` with command-line `args` (the first is the program
@@ -88,6 +89,7 @@ fn serve(args: &Args) -> Result<(), String> {
     socket
         .set_maxmsgsize(hard_cap)
         .and_then(|()| socket.set_linger(1000))
+        .and_then(|()| socket.set_rcvtimeo(POLL.as_millis() as i32))
         .map_err(|e| format!("cannot set socket options: {e}"))?;
     for endpoint in &args.bind {
         socket
@@ -105,22 +107,23 @@ fn serve(args: &Args) -> Result<(), String> {
         "ready"
     );
 
+    // A blocking receive with a timeout wakes sooner than zmq_poll, and the
+    // timeout keeps the stop flag and the snapshot clock looked at.
+    let mut timeout = POLL;
     while !stop.load(Ordering::Relaxed) {
-        let now = Instant::now();
-        let wait = service.until_tick(now).map_or(POLL, |due| due.min(POLL));
-        match socket.poll(zmq::POLLIN, wait.as_millis() as i64) {
-            Ok(_) | Err(zmq::Error::EINTR) => {}
-            Err(e) => return Err(format!("poll failed: {e}")),
+        let wait = service
+            .until_tick(Instant::now())
+            .map_or(POLL, |due| due.min(POLL));
+        if wait != timeout {
+            socket
+                .set_rcvtimeo(wait.as_millis().max(1) as i32)
+                .map_err(|e| format!("cannot set the receive timeout: {e}"))?;
+            timeout = wait;
         }
-        while !stop.load(Ordering::Relaxed) {
-            match socket.recv_multipart(zmq::DONTWAIT) {
-                Ok(frames) => answer(&socket, &mut service, frames),
-                Err(zmq::Error::EAGAIN) | Err(zmq::Error::EINTR) => break,
-                Err(e) => {
-                    warn!(error = %e, "receive failed");
-                    break;
-                }
-            }
+        match receive(&socket) {
+            Ok(frames) => answer(&socket, &mut service, frames),
+            Err(zmq::Error::EAGAIN) | Err(zmq::Error::EINTR) => {}
+            Err(e) => return Err(format!("receive failed: {e}")),
         }
         service.tick(Instant::now());
     }
@@ -130,16 +133,28 @@ fn serve(args: &Args) -> Result<(), String> {
     Ok(())
 }
 
+/// One message's frames, read in place (no copies).
+fn receive(socket: &zmq::Socket) -> Result<Vec<zmq::Message>, zmq::Error> {
+    let mut frames = vec![socket.recv_msg(0)?];
+    while socket.get_rcvmore()? {
+        frames.push(socket.recv_msg(0)?);
+    }
+    Ok(frames)
+}
+
 /// Answers one message: its last frame is the request, the frames before
 /// it (the peer's identity, and REQ's empty delimiter) are sent back first.
-fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<Vec<u8>>) {
+fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<zmq::Message>) {
     let Some(body) = frames.pop() else { return };
     if frames.is_empty() {
         return;
     }
     let reply = service.handle(&body);
-    frames.push(reply);
-    if let Err(e) = socket.send_multipart(frames, 0) {
+    let sent = frames
+        .into_iter()
+        .try_for_each(|frame| socket.send(frame, zmq::SNDMORE))
+        .and_then(|()| socket.send(reply, 0));
+    if let Err(e) = sent {
         debug!(error = %e, "reply not sent (peer gone)");
     }
 }
