@@ -40,8 +40,10 @@ class _BonusHolder:
         return self.bonus
 
 
-def _embed(embed_fn: EmbedFn, obs: Any) -> np.ndarray:
+def _embed(embed_fn: EmbedFn, obs: Any, head: Any) -> np.ndarray:
     embeddings = embed_fn(obs)
+    if head is not None:  # Litee+: the bonus sees W_u phi
+        return np.asarray(head.bonus_embedding(embeddings))
     if hasattr(embeddings, "detach"):  # a torch tensor
         embeddings = embeddings.detach().cpu().numpy()
     return np.asarray(embeddings)
@@ -55,6 +57,8 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         embed_fn: maps one observation to its critic embedding, shape (d,).
         bonus: the `litee.Bonus` to use; None to make one on the first step.
         update: False for evaluation: bonuses are queried, nothing is learned.
+        head: a Litee+ `litee.torch.InverseDynamicsHead`; the bonus is then
+            computed on its projection of each embedding.
         **config: settings of the Bonus made when `bonus` is None.
 
     In "episode" scope the env has id 0 and its matrix is reset at every
@@ -68,13 +72,17 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         bonus: Bonus | None = None,
         *,
         update: bool = True,
+        head: Any = None,
         **config: Any,
     ) -> None:
         self._holder = _BonusHolder(bonus, config)
-        gym.utils.RecordConstructorArgs.__init__(self, embed_fn=embed_fn, bonus=bonus, update=update, **config)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, embed_fn=embed_fn, bonus=bonus, update=update, head=head, **config
+        )
         gym.Wrapper.__init__(self, env)
         self.embed_fn = embed_fn
         self.update = update
+        self.head = head
 
     @property
     def bonus(self) -> Bonus | None:
@@ -88,7 +96,7 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        embedding = _embed(self.embed_fn, obs)
+        embedding = _embed(self.embed_fn, obs, self.head)
         bonus = self._holder.get(embedding)
         ids = np.zeros(1, dtype=np.uint64)
         out = (bonus.observe if self.update else bonus.query)(embedding.reshape(1, -1), ids)
@@ -122,6 +130,8 @@ class VectorLiteeBonus(VectorWrapper):
             called once per step on the whole batch.
         bonus: the `litee.Bonus` to use; None to make one on the first step.
         update: False for evaluation: bonuses are queried, nothing is learned.
+        head: a Litee+ `litee.torch.InverseDynamicsHead`; the bonus is then
+            computed on its projection of each embedding.
         **config: settings of the Bonus made when `bonus` is None.
 
     In "run" scope all sub-envs share one covariance; in "episode" scope
@@ -138,11 +148,13 @@ class VectorLiteeBonus(VectorWrapper):
         bonus: Bonus | None = None,
         *,
         update: bool = True,
+        head: Any = None,
         **config: Any,
     ) -> None:
         super().__init__(env)
         self.embed_fn = embed_fn
         self.update = update
+        self.head = head
         self._holder = _BonusHolder(bonus, config)
         self._autoreset = AutoresetMode(env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
         self._resetting = np.zeros(self.num_envs, dtype=bool)
@@ -168,7 +180,7 @@ class VectorLiteeBonus(VectorWrapper):
             next_obs = _replace_rows(obs, done, infos["final_obs"])
         observed = ~self._resetting if self._autoreset == AutoresetMode.NEXT_STEP else np.ones(self.num_envs, bool)
 
-        embeddings = _embed(self.embed_fn, next_obs)
+        embeddings = _embed(self.embed_fn, next_obs, self.head)
         bonus = self._holder.get(embeddings)
         deltas = np.zeros(self.num_envs, dtype=np.float64)
         ids = np.flatnonzero(observed)
