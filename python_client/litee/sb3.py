@@ -1,0 +1,140 @@
+"""Litee for Stable-Baselines3: a VecEnv wrapper and the critic's embedding.
+
+    model = PPO("MlpPolicy", venv)
+    model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), alpha=0.1))
+    model.learn(100_000)
+
+SB3 resets a finished sub-env inside `step`, so the observation it returns
+for that env is the next episode's first; the wrapper embeds the transition's
+real next observation, `infos[i]["terminal_observation"]`, instead. Put the
+wrapper outside `VecNormalize`, so that it embeds the normalised
+observations the critic sees and adds the bonus to the normalised reward.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+
+from litee._bonus import Bonus
+from litee.wrappers import _BonusHolder, _embed
+
+
+class LiteeVecEnv(VecEnvWrapper):
+    """Adds the Litee bonus to an SB3 VecEnv's rewards: one embedding call and
+    one engine call per step.
+
+    Args:
+        venv: the VecEnv to wrap.
+        embed_fn: maps a batch of observations to embeddings, shape (n, d),
+            for example `critic_embedding(model)`.
+        bonus: the `litee.Bonus` to use; None to make one on the first step.
+        update: False for evaluation: bonuses are queried, nothing is learned.
+        head: a Litee+ `litee.torch.InverseDynamicsHead`; the bonus is then
+            computed on its projection of each embedding.
+        **config: settings of the Bonus made when `bonus` is None.
+
+    Each step's `infos[i]` gains "litee_bonus" (the amount added) and
+    "extrinsic_reward" (the env's own reward). In "episode" scope sub-env i
+    has env id i, reset when its episode ends.
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        embed_fn: Callable[[Any], Any],
+        bonus: Bonus | None = None,
+        *,
+        update: bool = True,
+        head: Any = None,
+        **config: Any,
+    ) -> None:
+        super().__init__(venv)
+        self.embed_fn = embed_fn
+        self.update = update
+        self.head = head
+        self._holder = _BonusHolder(bonus, config)
+
+    @property
+    def bonus(self) -> Bonus | None:
+        """The Bonus in use (None until the first step when made from a config)."""
+        return self._holder.bonus
+
+    def reset(self):
+        obs = self.venv.reset()
+        if self._holder.bonus is not None:
+            self._holder.bonus.end_episodes(np.arange(self.num_envs))
+        return obs
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        next_obs = _next_observations(obs, dones, infos)
+        embeddings = _embed(self.embed_fn, next_obs, self.head)
+        bonus = self._holder.get(embeddings)
+        ids = np.arange(self.num_envs)
+        out = (bonus.observe if self.update else bonus.query)(embeddings.reshape(self.num_envs, -1), ids)
+        for info, extrinsic, added in zip(infos, rewards, out.reward):
+            info["extrinsic_reward"] = float(extrinsic)
+            info["litee_bonus"] = float(added)
+        finished = np.flatnonzero(dones)
+        if finished.size:
+            bonus.end_episodes(finished)
+        return obs, (rewards + out.reward).astype(rewards.dtype), dones, infos
+
+
+def _next_observations(obs: Any, dones: np.ndarray, infos: list[dict]) -> Any:
+    """Each sub-env's next observation: the terminal one where an episode ended."""
+    ended = [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]]
+    if not ended:
+        return obs
+    if isinstance(obs, dict):
+        fixed = {key: np.array(value, copy=True) for key, value in obs.items()}
+        for i in ended:
+            for key in fixed:
+                fixed[key][i] = infos[i]["terminal_observation"][key]
+        return fixed
+    fixed = np.array(obs, copy=True)
+    for i in ended:
+        fixed[i] = infos[i]["terminal_observation"]
+    return fixed
+
+
+def critic_embedding(model: BaseAlgorithm) -> Callable[[Any], torch.Tensor]:
+    """The critic's penultimate layer of a built SB3 model, as `embed_fn`.
+
+    - On-policy actor-critics (PPO, A2C): the value net's last hidden layer,
+      `mlp_extractor.forward_critic` (64 units with the default net_arch).
+    - SAC and TD3: the first Q-network's last hidden layer on
+      (s', mu(s')), the policy's deterministic action at s' (256 units by
+      default).
+
+    The returned function takes a batch of observations as the VecEnv gives
+    them and runs without gradients.
+    """
+    policy = model.policy
+    if hasattr(policy, "mlp_extractor"):
+
+        def embed(obs: Any) -> torch.Tensor:
+            with torch.no_grad():
+                tensor = policy.obs_to_tensor(obs)[0]
+                features = BaseModel.extract_features(policy, tensor, policy.vf_features_extractor)
+                return policy.mlp_extractor.forward_critic(features)
+
+        return embed
+    if hasattr(policy, "critic") and hasattr(policy, "actor"):
+        critic = policy.critic
+
+        def embed(obs: Any) -> torch.Tensor:
+            with torch.no_grad():
+                tensor = policy.obs_to_tensor(obs)[0]
+                actions = policy(tensor, deterministic=True)
+                features = critic.extract_features(tensor, critic.features_extractor)
+                return critic.q_networks[0][:-1](torch.cat([features, actions], dim=1))
+
+        return embed
+    raise TypeError(f"no critic embedding known for {type(model).__name__}: expected PPO/A2C or SAC/TD3")

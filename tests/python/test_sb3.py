@@ -1,0 +1,108 @@
+"""litee.sb3 with real Stable-Baselines3 agents: bonuses reach the buffers they learn from."""
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from litee.sb3 import LiteeVecEnv, critic_embedding
+
+from oracle import Oracle
+
+torch.set_num_threads(1)
+
+
+class Steps(BaseCallback):
+    """Records, per step, the extrinsic rewards and bonuses the wrapper reported."""
+
+    def __init__(self):
+        super().__init__()
+        self.extrinsic, self.bonus, self.new_obs = [], [], []
+
+    def _on_step(self):
+        infos = self.locals["infos"]
+        self.extrinsic.append([info["extrinsic_reward"] for info in infos])
+        self.bonus.append([info["litee_bonus"] for info in infos])
+        self.new_obs.append(np.array(self.locals["new_obs"], copy=True))
+        return True
+
+
+def test_ppo_learns_from_shaped_rewards():
+    venv = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), alpha=0.5))
+    steps = Steps()
+    model.learn(total_timesteps=256, callback=steps)
+    shaped = np.array(steps.extrinsic[-64:]) + np.array(steps.bonus[-64:])
+    np.testing.assert_allclose(model.rollout_buffer.rewards, shaped, rtol=1e-6)
+    assert np.all(np.array(steps.bonus) > 0)
+    assert model.get_env().bonus.dim == 64
+
+
+@pytest.mark.parametrize("algo", [SAC, TD3])
+def test_off_policy_replay_buffer_holds_the_bonus(algo):
+    venv = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    model = algo("MlpPolicy", venv, learning_starts=100, buffer_size=1000, seed=0, device="cpu")
+    model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), alpha=0.5))
+    steps = Steps()
+    model.learn(total_timesteps=300, callback=steps)
+    stored = model.replay_buffer.rewards[:300, 0]
+    shaped = np.array(steps.extrinsic)[:, 0] + np.array(steps.bonus)[:, 0]
+    np.testing.assert_allclose(stored, shaped, rtol=1e-6)
+    assert np.all(np.array(steps.bonus) > 0)
+    width = 256 if algo is SAC else 300  # SB3's default critic widths
+    assert model.get_env().bonus.dim == width
+
+
+def test_terminal_observations_are_embedded_against_the_oracle():
+    venv = make_vec_env("CartPole-v1", n_envs=3, seed=1)
+    w = np.random.default_rng(0).standard_normal((4, 5))
+    env = LiteeVecEnv(venv, lambda obs: np.tanh(obs @ w), scope="episode", alpha=0.3)
+    oracle = Oracle(5, alpha=0.3, scope="episode")
+    env.reset()
+    rng = np.random.default_rng(1)
+    ends = 0
+    for _ in range(150):
+        env.step_async(rng.integers(0, 2, size=3))
+        obs, reward, dones, infos = env.step_wait()
+        next_obs = obs.copy()
+        for i in np.flatnonzero(dones):
+            next_obs[i] = infos[i]["terminal_observation"]
+        expected = oracle.observe(np.tanh(next_obs @ w), np.arange(3))[2]
+        np.testing.assert_allclose([info["litee_bonus"] for info in infos], expected, rtol=1e-10)
+        np.testing.assert_allclose(reward, [info["extrinsic_reward"] for info in infos] + expected, rtol=1e-6)
+        oracle.end_episodes(np.flatnonzero(dones))
+        ends += int(dones.sum())
+    assert ends > 3
+
+
+def test_under_vec_normalize_the_critic_sees_normalised_observations():
+    venv = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=2))
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    seen = []
+    embed = critic_embedding(model)
+
+    def recording(obs):
+        seen.append(np.array(obs, copy=True))
+        return embed(obs)
+
+    model.set_env(LiteeVecEnv(model.get_env(), recording, alpha=0.2))
+    steps = Steps()
+    model.learn(total_timesteps=128, callback=steps)
+    assert model.get_vec_normalize_env() is venv
+    # Away from episode ends, the embedded observations are the normalised ones handed to PPO.
+    np.testing.assert_allclose(seen[5], steps.new_obs[5], rtol=1e-6)
+    assert np.abs(np.array(seen)).max() <= venv.clip_obs
+    shaped = np.array(steps.extrinsic[-64:]) + np.array(steps.bonus[-64:])
+    np.testing.assert_allclose(model.rollout_buffer.rewards, shaped, rtol=1e-6)
+
+
+def test_critic_embedding_refuses_unknown_models():
+    class NotAnAgent:
+        policy = object()
+
+    with pytest.raises(TypeError, match="no critic embedding"):
+        critic_embedding(NotAnAgent())
