@@ -4,7 +4,8 @@ CleanRL's ppo_continuous_action.py, readable top to bottom, with one change:
 the vector env is wrapped in `litee.wrappers.VectorLiteeBonus`, which embeds
 each transition's next observation with the critic's penultimate layer and
 adds alpha * bonus to the reward PPO learns from. Episodic returns are the
-env's own (recorded before any reward shaping).
+env's own (recorded before any reward shaping). The curve goes to a CSV and
+to TensorBoard (`tensorboard --logdir runs`).
 
     python examples/ppo_continuous.py --litee ucb --total-timesteps 200000
 """
@@ -25,6 +26,7 @@ import torch
 import torch.nn as nn
 import torch.optim as optim
 from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import litee
@@ -39,6 +41,7 @@ def parse_args(argv=None):
     p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ucb", help="exploration bonus mode")
     p.add_argument("--litee-alpha", type=float, default=0.1, help="bonus coefficient (paper, Swimmer: 0.1)")
     p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
+    p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address (tcp://, ipc://)')
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--num-steps", type=int, default=2048, help="steps per env per rollout")
     p.add_argument("--learning-rate", type=float, default=3e-4)
@@ -137,7 +140,16 @@ def main(argv=None):
 
     bonus = None
     if args.litee != "off":
-        bonus = litee.Bonus(dim=64, ridge=args.litee_ridge, alpha=args.litee_alpha, mode=args.litee, seed=args.seed)
+        run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
+        bonus = litee.Bonus(
+            dim=64,
+            ridge=args.litee_ridge,
+            alpha=args.litee_alpha,
+            mode=args.litee,
+            seed=args.seed,
+            backend=args.litee_backend,
+            run=run_name,
+        )
 
         @torch.no_grad()
         def embed(next_obs):
@@ -156,6 +168,7 @@ def main(argv=None):
     curve = csv.writer(csv_file)
     curve.writerow(["iteration", "global_step", "episodic_return", "episodes", "litee_bonus", "sps"])
     recent_returns = deque(maxlen=10)
+    writer = SummaryWriter(str(run_dir))
 
     global_step = 0
     start_time = time.time()
@@ -241,6 +254,10 @@ def main(argv=None):
         mean_return = float(np.mean(iteration_returns)) if iteration_returns else ""
         curve.writerow([iteration, global_step, mean_return, len(iteration_returns), mean_bonus, round(sps)])
         csv_file.flush()
+        writer.add_scalar("charts/litee_bonus", mean_bonus, global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        for episodic_return in iteration_returns:
+            writer.add_scalar("charts/episodic_return", episodic_return, global_step)
         shown = f"{np.mean(recent_returns):.1f}" if recent_returns else "-"
         progress.update(args.batch_size)
         progress.set_postfix(ret=shown, bonus=f"{mean_bonus:.4f}", sps=round(sps))
@@ -249,6 +266,7 @@ def main(argv=None):
 
     progress.close()
     csv_file.close()
+    writer.close()
     envs.close()
     elapsed = time.time() - start_time
     final = f"{np.mean(recent_returns):.2f}" if recent_returns else "n/a (no episode finished)"
@@ -258,7 +276,7 @@ def main(argv=None):
     if bonus is not None:
         stats = bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
-    print(f"  curve:           {run_dir / 'curve.csv'}")
+    print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
 
 
 if __name__ == "__main__":

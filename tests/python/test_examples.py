@@ -1,11 +1,15 @@
 """The examples run end to end, as a user would start them."""
 
 import csv
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from sidecar import Server
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -36,3 +40,62 @@ def test_ppo_continuous_trains_and_writes_its_curve(tmp_path, mode):
     assert [int(r["global_step"]) for r in rows] == [1024, 2048]
     bonuses = [float(r["litee_bonus"]) for r in rows]
     assert all(b > 0 for b in bonuses) if mode == "ucb" else all(b == 0 for b in bonuses)
+
+
+def load_example(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("name", ["sac_continuous", "td3_continuous"])
+def test_off_policy_examples_store_the_bonus_in_the_replay_buffer(tmp_path, name):
+    example = load_example(name)
+    common = ["--total-timesteps", "400", "--learning-starts", "300", "--batch-size", "64", "--log-every", "200"]
+    off = example.main([*common, "--litee", "off", "--output", str(tmp_path / "off"), "--no-progress"])
+    on = example.main([*common, "--litee", "ucb", "--output", str(tmp_path / "on"), "--no-progress"])
+    # Until learning starts, actions are random and seeded: the same transitions in both runs.
+    np.testing.assert_array_equal(on["buffer"].obs[:300], off["buffer"].obs[:300])
+    added = on["buffer"].rewards[:300] - off["buffer"].rewards[:300]
+    assert np.all(added > 0)
+    assert on["bonus"].stats()["rows"] == 400 and off["bonus"] is None
+    with open(tmp_path / "on" / "curve.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["global_step"]) for r in rows] == [200, 400]
+    assert all(float(r["litee_bonus"]) > 0 for r in rows)
+
+
+@pytest.mark.parametrize("variant", [["--litee", "off"], ["--litee", "ts"], ["--litee", "ts", "--litee-plus"]])
+def test_ppo_sparse_trains_on_minigrid(tmp_path, variant):
+    args = ["--total-timesteps", "2048", "--num-envs", "4", "--num-steps", "256", "--output", str(tmp_path)]
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "ppo_sparse.py"), *args, *variant, "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    assert "MiniGrid-DoorKey-5x5-v0, PPO" in run.stdout
+    assert ("litee+ head:" in run.stdout) == ("--litee-plus" in variant)
+    with open(tmp_path / "curve.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["global_step"]) for r in rows] == [1024, 2048]
+    bonuses = [float(r["litee_bonus"]) for r in rows]
+    assert all(b == 0 for b in bonuses) if "off" in variant else any(b != 0 for b in bonuses)
+    if "--litee-plus" in variant:
+        assert all(float(r["idm_loss"]) > 0 for r in rows)
+
+
+def test_examples_run_against_a_litee_server(tmp_path):
+    address = f"ipc://{tmp_path}/litee.sock"
+    with Server("--bind", address):
+        args = ["--total-timesteps", "1024", "--num-envs", "4", "--num-steps", "256", "--output", str(tmp_path / "r")]
+        run = subprocess.run(
+            [sys.executable, str(ROOT / "examples" / "ppo_sparse.py"), *args, "--litee-backend", address],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=True,
+        )
+    assert "1024 embeddings" in run.stdout

@@ -1,0 +1,220 @@
+"""Measured learning: train {off, litee, litee+} over several seeds, then report.
+
+Each task names an example script, its step budget and its variants. Every
+(variant, seed) run is one subprocess of the example, --jobs at a time (one
+per core by default), writing its CSV to
+bench/rl/results/<task>/<variant>__<seed>/curve.csv. The report then writes,
+next to them:
+
+- curves.png: the mean extrinsic episodic return of each variant against
+  steps, with its 95% confidence band over seeds (Student t);
+- results.md: per variant, the final return (the mean over the last 10% of
+  the budget) +- 95% CI, its difference to `off` +- 95% CI (Welch), the area
+  under the curve (the mean return over the whole budget), wall time and
+  steps/s, and litee's speed cost against `off`.
+
+    python bench/rl/run.py swimmer-ppo --seeds 1 2 3
+    python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS = Path(__file__).resolve().parent / "results"
+EXAMPLES = ROOT / "examples"
+
+TASKS = {
+    "swimmer-ppo": {
+        "script": "ppo_continuous.py",
+        "args": ["--env-id", "Swimmer-v5"],
+        "budget": 200_000,
+        "variants": {"off": ["--litee", "off"], "litee": ["--litee", "ucb", "--litee-alpha", "0.1"]},
+    },
+    "doorkey8-ppo": {
+        "script": "ppo_sparse.py",
+        "args": ["--env-id", "MiniGrid-DoorKey-8x8-v0"],
+        "budget": 500_000,
+        "variants": {
+            "off": ["--litee", "off"],
+            "litee": ["--litee", "ts"],
+            "litee+": ["--litee", "ts", "--litee-plus"],
+        },
+    },
+    "swimmer-sac": {
+        "script": "sac_continuous.py",
+        "args": ["--env-id", "Swimmer-v5"],
+        "budget": 30_000,
+        "variants": {"off": ["--litee", "off"], "litee": ["--litee", "ucb", "--litee-alpha", "0.1"]},
+    },
+}
+
+# Two-sided 95% Student t quantiles by degrees of freedom.
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+
+
+def t95(dof: float) -> float:
+    return T95.get(int(dof), 1.96) if dof >= 1 else float("nan")
+
+
+def run_one(task: dict, variant: str, seed: int, out: Path) -> tuple[str, int, float, int]:
+    out.mkdir(parents=True, exist_ok=True)
+    command = [
+        sys.executable,
+        str(EXAMPLES / task["script"]),
+        *task["args"],
+        *task["variants"][variant],
+        "--total-timesteps",
+        str(task["budget"]),
+        "--seed",
+        str(seed),
+        "--output",
+        str(out),
+        "--no-progress",
+    ]
+    start = time.time()
+    with open(out / "log.txt", "w") as log:
+        code = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT).returncode
+    return variant, seed, time.time() - start, code
+
+
+def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """Steps, the extrinsic return curve (last-known mean of recent episodes) and the final steps/s."""
+    steps, returns, sps = [], [], 0.0
+    recent: list[float] = []
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            if row["episodic_return"]:
+                recent = (recent + [float(row["episodic_return"])])[-5:]
+            steps.append(int(row["global_step"]))
+            returns.append(np.mean(recent) if recent else np.nan)
+            sps = float(row["sps"])
+    values = np.array(returns, dtype=float)
+    first = np.flatnonzero(~np.isnan(values))
+    values[: first[0] if first.size else len(values)] = values[first[0]] if first.size else 0.0
+    return np.array(steps), values, sps
+
+
+def mean_ci(samples: np.ndarray) -> tuple[float, float]:
+    n = len(samples)
+    mean = float(np.mean(samples))
+    if n < 2:
+        return mean, float("nan")
+    return mean, t95(n - 1) * float(np.std(samples, ddof=1)) / math.sqrt(n)
+
+
+def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Mean difference a - b and its 95% half-width (Welch's t)."""
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    se = math.sqrt(va + vb)
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)) if se > 0 else len(a) + len(b) - 2
+    return float(np.mean(a) - np.mean(b)), t95(dof) * se
+
+
+def report(name: str, task: dict, folder: Path, walls: dict[tuple[str, int], float]) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid = np.linspace(0, task["budget"], 101)[1:]
+    rows, figure = [], plt.figure(figsize=(6, 4))
+    finals, speeds = {}, {}
+    for variant in task["variants"]:
+        curves, final, auc, sps, wall = [], [], [], [], []
+        for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
+            steps, values, speed = read_curve(path)
+            if len(steps) == 0:
+                continue
+            curve = np.interp(grid, steps, values)
+            curves.append(curve)
+            final.append(curve[grid >= 0.9 * task["budget"]].mean())
+            auc.append(curve.mean())
+            sps.append(speed)
+            seed = int(path.parent.name.split("__")[1])
+            wall.append(walls.get((variant, seed), float("nan")))
+        if not curves:
+            continue
+        stack = np.array(curves)
+        mean = stack.mean(0)
+        half = np.array([mean_ci(stack[:, i])[1] for i in range(len(grid))])
+        plt.plot(grid, mean, label=f"{variant} (n={len(curves)})")
+        if len(curves) > 1:
+            plt.fill_between(grid, mean - half, mean + half, alpha=0.2)
+        finals[variant], speeds[variant] = np.array(final), float(np.mean(sps))
+        rows.append((variant, len(curves), mean_ci(np.array(final)), mean_ci(np.array(auc)), np.nanmean(wall)))
+    plt.xlabel("environment steps")
+    plt.ylabel("episodic return (extrinsic)")
+    plt.title(name)
+    plt.legend()
+    plt.tight_layout()
+    figure.savefig(folder / "curves.png", dpi=110)
+
+    lines = [
+        f"### {name}: {task['script']} {' '.join(task['args'])}, {task['budget']:,} steps",
+        "",
+        "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | AUC ± 95% CI "
+        "| wall s | steps/s | speed vs off |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for variant, n, (final, final_ci), (auc, auc_ci), wall in rows:
+        versus, speed = "—", "—"
+        if variant != "off" and "off" in finals and n > 1 and len(finals["off"]) > 1:
+            diff, diff_ci = welch(finals[variant], finals["off"])
+            versus = f"{diff:+.3g} ± {diff_ci:.3g}"
+        if variant != "off" and "off" in speeds:
+            speed = f"{speeds[variant] / speeds['off'] - 1:+.1%}"
+        lines.append(
+            f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {auc:.3g} ± {auc_ci:.3g} "
+            f"| {wall:.0f} | {speeds[variant]:,.0f} | {speed} |"
+        )
+    text = "\n".join(lines) + "\n"
+    (folder / "results.md").write_text(text)
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("task", choices=sorted(TASKS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--variants", nargs="+", default=None, help="a subset of the task's variants")
+    parser.add_argument("--budget", type=int, default=None, help="override the task's step budget")
+    parser.add_argument("--jobs", type=int, default=2, help="runs at once (one per core)")
+    parser.add_argument("--report-only", action="store_true", help="only redraw the report from existing CSVs")
+    args = parser.parse_args()
+    task = dict(TASKS[args.task])
+    if args.budget:
+        task["budget"] = args.budget
+    if args.variants:
+        task["variants"] = {v: task["variants"][v] for v in args.variants}
+    folder = RESULTS / args.task
+    walls: dict[tuple[str, int], float] = {}
+    if (folder / "walls.csv").exists():
+        for line in (folder / "walls.csv").read_text().split():
+            v, s, w = line.split(",")
+            walls[v, int(s)] = float(w)
+    if not args.report_only:
+        jobs = [(v, s) for s in args.seeds for v in task["variants"]]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            futures = [pool.submit(run_one, task, v, s, folder / f"{v}__{s}") for v, s in jobs]
+            for future in futures:
+                variant, seed, wall, code = future.result()
+                walls[variant, seed] = wall
+                status = "ok" if code == 0 else f"FAILED ({code}), see log.txt"
+                print(f"{args.task} {variant} seed {seed}: {wall:.0f} s {status}", flush=True)
+        (folder / "walls.csv").write_text("".join(f"{v},{s},{w:.1f}\n" for (v, s), w in sorted(walls.items())))
+    print(report(args.task, task, folder, walls))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,317 @@
+"""PPO with Litee or Litee+ on a sparse-reward MiniGrid task.
+
+CleanRL's ppo.py for discrete actions, readable top to bottom, on MiniGrid
+(reward only on reaching the goal). The vector env is wrapped in
+`litee.wrappers.VectorLiteeBonus`, which embeds each transition's next
+observation with the critic's penultimate layer and adds alpha * bonus to the
+reward PPO learns from. With `--litee-plus`, a Litee+ inverse-dynamics head
+(`litee.torch.InverseDynamicsHead`) is trained beside the agent on
+(phi(s_t), phi(s_t+1)) -> a_t, and the bonus is computed on its projection
+W_u phi(s_t+1). Episodic returns are the env's own. The curve goes to a CSV
+and to TensorBoard.
+
+    python examples/ppo_sparse.py --litee ts --litee-plus --total-timesteps 150000
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import random
+import time
+from collections import deque
+from pathlib import Path
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid envs)
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.optim as optim
+from minigrid.wrappers import ImgObsWrapper
+from torch.distributions.categorical import Categorical
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import litee
+from litee.torch import InverseDynamicsHead
+from litee.wrappers import VectorLiteeBonus
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-id", default="MiniGrid-DoorKey-5x5-v0")
+    p.add_argument("--total-timesteps", type=int, default=150_000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ts", help="exploration bonus mode")
+    p.add_argument("--litee-alpha", type=float, default=0.005, help="bonus coefficient")
+    p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
+    p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address (tcp://, ipc://)')
+    p.add_argument("--litee-plus", action="store_true", help="train a Litee+ inverse-dynamics head, bonus on W_u phi")
+    p.add_argument("--litee-plus-dim", type=int, default=16, help="d~, the projection's width")
+    p.add_argument("--idm-coef", type=float, default=1.0, help="weight of the inverse-dynamics loss")
+    p.add_argument("--num-envs", type=int, default=8)
+    p.add_argument("--num-steps", type=int, default=128, help="steps per env per rollout")
+    p.add_argument("--learning-rate", type=float, default=2.5e-4)
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--gae-lambda", type=float, default=0.95)
+    p.add_argument("--num-minibatches", type=int, default=4)
+    p.add_argument("--update-epochs", type=int, default=4)
+    p.add_argument("--clip-coef", type=float, default=0.2)
+    p.add_argument("--ent-coef", type=float, default=0.01)
+    p.add_argument("--vf-coef", type=float, default=0.5)
+    p.add_argument("--max-grad-norm", type=float, default=0.5)
+    p.add_argument("--torch-threads", type=int, default=1, help="small nets run fastest on one thread")
+    p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__<variant>__<seed>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
+    args = p.parse_args(argv)
+    if args.litee_plus and args.litee == "off":
+        p.error("--litee-plus needs a bonus: --litee ucb or ts")
+    args.batch_size = args.num_envs * args.num_steps
+    args.minibatch_size = args.batch_size // args.num_minibatches
+    args.num_iterations = max(1, args.total_timesteps // args.batch_size)
+    args.variant = "off" if args.litee == "off" else args.litee + ("-plus" if args.litee_plus else "")
+    return args
+
+
+def make_env(env_id):
+    def thunk():
+        env = gym.make(env_id)
+        env = ImgObsWrapper(env)  # the agent's 7x7 partial view
+        env = gym.wrappers.FlattenObservation(env)
+        env = gym.wrappers.RecordEpisodeStatistics(env)  # extrinsic returns, before any shaping
+        return env
+
+    return thunk
+
+
+def layer_init(layer, std=2**0.5, bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim, num_actions):
+        super().__init__()
+        # The critic's body; its 64-unit output is the Litee embedding phi(s).
+        self.critic_body = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
+        )
+        self.critic_head = layer_init(nn.Linear(64, 1), std=1.0)
+        self.actor = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, num_actions), std=0.01),
+        )
+
+    def critic_embedding(self, x):
+        return self.critic_body(x)
+
+    def get_value(self, x):
+        return self.critic_head(self.critic_body(x))
+
+    def get_action_and_value(self, x, action=None):
+        probs = Categorical(logits=self.actor(x))
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action), probs.entropy(), self.get_value(x)
+
+
+def to_tensor(obs):
+    return torch.as_tensor(np.asarray(obs), dtype=torch.float32) / 10.0  # MiniGrid codes are small integers
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    run_dir = args.output or Path("runs") / f"{args.env_id}__{args.variant}__{args.seed}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    random.seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+
+    # SAME_STEP autoreset: a finished sub-env returns its next episode's first
+    # observation, and the transition's real next observation is in info["final_obs"].
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    num_actions = int(envs.single_action_space.n)
+    agent = Agent(obs_dim, num_actions)
+    head = InverseDynamicsHead(64, num_actions=num_actions, projection_dim=args.litee_plus_dim, hidden_dim=32)
+    trained = list(agent.parameters()) + (list(head.parameters()) if args.litee_plus else [])
+    optimizer = optim.Adam(trained, lr=args.learning_rate, eps=1e-5)
+
+    bonus = None
+    if args.litee != "off":
+        run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
+        bonus = litee.Bonus(
+            dim=args.litee_plus_dim if args.litee_plus else 64,
+            ridge=args.litee_ridge,
+            alpha=args.litee_alpha,
+            mode=args.litee,
+            seed=args.seed,
+            backend=args.litee_backend,
+            run=run_name,
+        )
+
+        @torch.no_grad()
+        def embed(next_obs):
+            return agent.critic_embedding(to_tensor(next_obs))
+
+        envs = VectorLiteeBonus(envs, embed, bonus, head=head if args.litee_plus else None)
+
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
+    true_next_obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))  # for the inverse-dynamics loss
+    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
+    logprobs = torch.zeros((args.num_steps, args.num_envs))
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    dones = torch.zeros((args.num_steps, args.num_envs))
+    values = torch.zeros((args.num_steps, args.num_envs))
+
+    csv_file = open(run_dir / "curve.csv", "w", newline="")
+    curve = csv.writer(csv_file)
+    curve.writerow(["iteration", "global_step", "episodic_return", "episodes", "litee_bonus", "idm_loss", "sps"])
+    writer = SummaryWriter(str(run_dir))
+    recent_returns = deque(maxlen=20)
+
+    global_step = 0
+    start_time = time.time()
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = to_tensor(next_obs)
+    next_done = torch.zeros(args.num_envs)
+    progress = tqdm(total=args.num_iterations * args.batch_size, unit="step", disable=args.no_progress)
+    agent_parameters = sum(p.numel() for p in agent.parameters())
+
+    for iteration in range(1, args.num_iterations + 1):
+        frac = 1.0 - (iteration - 1.0) / args.num_iterations
+        optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+        iteration_returns, bonus_sum, idm_losses = [], 0.0, []
+
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            obs[step] = next_obs
+            dones[step] = next_done
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+
+            raw_next, reward, terminations, truncations, infos = envs.step(action.numpy())
+            done = np.logical_or(terminations, truncations)
+            real_next = np.array(raw_next, copy=True)
+            if done.any():
+                real_next[done] = np.stack(infos["final_obs"][done])
+                final = infos["final_info"]
+                for i in np.flatnonzero(final.get("_episode", [])):
+                    iteration_returns.append(float(final["episode"]["r"][i]))
+            true_next_obs[step] = to_tensor(real_next)
+            rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+            next_done = torch.as_tensor(done, dtype=torch.float32)
+            next_obs = to_tensor(raw_next)
+            bonus_sum += float(np.sum(infos.get("litee_bonus", 0.0)))
+        recent_returns.extend(iteration_returns)
+
+        # Generalized advantage estimation (on the shaped reward).
+        with torch.no_grad():
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(rewards)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                nextnonterminal = 1.0 - (next_done if t == args.num_steps - 1 else dones[t + 1])
+                nextvalues = next_value if t == args.num_steps - 1 else values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        b_obs = obs.reshape((-1, obs_dim))
+        b_next_obs = true_next_obs.reshape((-1, obs_dim))
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape(-1)
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        b_inds = np.arange(args.batch_size)
+        for _ in range(args.update_epochs):
+            rng.shuffle(b_inds)
+            for start in range(0, args.batch_size, args.minibatch_size):
+                mb_inds = b_inds[start : start + args.minibatch_size]
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+                mb_advantages = b_advantages[mb_inds]
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                newvalue = newvalue.view(-1)
+                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(
+                    newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef
+                )
+                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+
+                loss = pg_loss - args.ent_coef * entropy.mean() + v_loss * args.vf_coef
+                if args.litee_plus:
+                    # Litee+: the inverse-dynamics loss shapes the critic's embedding.
+                    phi_t = agent.critic_embedding(b_obs[mb_inds])
+                    phi_next = agent.critic_embedding(b_next_obs[mb_inds])
+                    idm_loss = head.loss(phi_t, phi_next, b_actions[mb_inds])
+                    loss = loss + args.idm_coef * idm_loss
+                    idm_losses.append(idm_loss.item())
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(trained, args.max_grad_norm)
+                optimizer.step()
+
+        sps = global_step / (time.time() - start_time)
+        mean_bonus = bonus_sum / args.batch_size
+        mean_idm = float(np.mean(idm_losses)) if idm_losses else ""
+        mean_return = float(np.mean(iteration_returns)) if iteration_returns else ""
+        curve.writerow([iteration, global_step, mean_return, len(iteration_returns), mean_bonus, mean_idm, round(sps)])
+        csv_file.flush()
+        writer.add_scalar("charts/litee_bonus", mean_bonus, global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        if idm_losses:
+            writer.add_scalar("losses/inverse_dynamics", mean_idm, global_step)
+        for episodic_return in iteration_returns:
+            writer.add_scalar("charts/episodic_return", episodic_return, global_step)
+        shown = f"{np.mean(recent_returns):.2f}" if recent_returns else "-"
+        progress.update(args.batch_size)
+        progress.set_postfix(ret=shown, bonus=f"{mean_bonus:.4f}", sps=round(sps))
+        if args.no_progress:
+            print(f"step {global_step}: return {shown}, bonus {mean_bonus:.4f}, {round(sps)} steps/s", flush=True)
+
+    progress.close()
+    csv_file.close()
+    writer.close()
+    envs.close()
+    elapsed = time.time() - start_time
+    final = f"{np.mean(recent_returns):.3f}" if recent_returns else "n/a (no episode finished)"
+    print(f"\n{args.env_id}, PPO, litee={args.variant}, seed {args.seed}")
+    print(f"  steps:           {global_step} in {elapsed:.0f}s ({global_step / elapsed:.0f} steps/s)")
+    print(f"  episodic return: {final} (mean of the last {len(recent_returns)} episodes, extrinsic)")
+    if bonus is not None:
+        stats = bonus.stats()
+        print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
+    if args.litee_plus:
+        share = head.num_parameters() / agent_parameters
+        print(f"  litee+ head:     {head.num_parameters()} parameters ({share:.1%} of the agent's {agent_parameters})")
+    print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
+
+
+if __name__ == "__main__":
+    main()
