@@ -99,3 +99,17 @@ def test_examples_run_against_a_litee_server(tmp_path):
             check=True,
         )
     assert "1024 embeddings" in run.stdout
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_sb3_example(algo):
+    steps = "512" if algo == "ppo" else "200"
+    args = ["--algo", algo, "--env-id", "Pendulum-v1", "--total-timesteps", steps]
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "sb3_litee.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    assert f"SB3 {algo.upper()}, litee=ucb" in run.stdout and " embeddings, " in run.stdout
