@@ -116,6 +116,12 @@ class Bonus:
         """The run's name on the server (None when embedded)."""
         return getattr(self._engine, "run", None)
 
+    def snapshot(self) -> None:
+        """Asks the server to write this run's snapshot now (it needs --data-dir)."""
+        if self.backend == EMBEDDED:
+            raise _engine.LiteeError("snapshot() is for runs on a litee-server; save state_dict() instead")
+        self._engine.snapshot()
+
     def close(self) -> None:
         """Closes the connection to the server (the run stays there); nothing to do when embedded."""
         close = getattr(self._engine, "close", None)

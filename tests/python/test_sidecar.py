@@ -244,6 +244,11 @@ def test_errors_reach_the_client_as_lite_errors_with_codes(server):
     with pytest.raises(litee.LiteeError, match="unknown run"):
         litee.Bonus.attach(server.address, "missing")
     assert bonus.stats()["rows"] == 0
+    with pytest.raises(litee.LiteeError, match="no snapshots: start it with --data-dir") as caught:
+        bonus.snapshot()
+    assert caught.value.code == "no_data_dir"
+    with pytest.raises(litee.LiteeError, match="state_dict"):
+        litee.Bonus(D).snapshot()
 
 
 def test_no_server_is_a_clear_error(tmp_path):
@@ -312,7 +317,7 @@ def test_periodic_and_requested_snapshots(tmp_path):
         remote = litee.Bonus.attach(server.address, "ticking")
         assert remote.stats()["rows"] == 7
         remote.observe(np.ones((3, D)))
-        remote._engine.snapshot()
+        remote.snapshot()
         server.stop(signal.SIGKILL)
     with Server(*args) as server:
         assert litee.Bonus.attach(server.address, "ticking").stats()["rows"] == 10
@@ -342,7 +347,7 @@ def test_close_forgets_the_run_and_its_snapshot(tmp_path):
     data = tmp_path / "data"
     with Server("--bind", f"ipc://{tmp_path}/x.sock", "--data-dir", str(data)) as server:
         bonus = litee.Bonus(D, backend=server.address, run="brief")
-        bonus._engine.snapshot()
+        bonus.snapshot()
         assert (data / "brief.litee").exists()
         bonus._engine.call("close")
         assert not (data / "brief.litee").exists()
