@@ -22,9 +22,9 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import re
 import subprocess
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -67,7 +67,7 @@ def t95(dof: float) -> float:
     return T95.get(int(dof), 1.96) if dof >= 1 else float("nan")
 
 
-def run_one(task: dict, variant: str, seed: int, out: Path) -> tuple[str, int, float, int]:
+def run_one(task: dict, variant: str, seed: int, out: Path) -> tuple[str, int, int]:
     out.mkdir(parents=True, exist_ok=True)
     command = [
         sys.executable,
@@ -82,10 +82,15 @@ def run_one(task: dict, variant: str, seed: int, out: Path) -> tuple[str, int, f
         str(out),
         "--no-progress",
     ]
-    start = time.time()
     with open(out / "log.txt", "w") as log:
         code = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT).returncode
-    return variant, seed, time.time() - start, code
+    return variant, seed, code
+
+
+def read_wall(log: Path) -> float:
+    """The training wall time the example printed in its summary (nan for an unfinished run)."""
+    found = re.search(r"^  steps: +\d+ in (\d+)s", log.read_text(errors="replace"), re.MULTILINE)
+    return float(found.group(1)) if found else float("nan")
 
 
 def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -121,7 +126,7 @@ def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return float(np.mean(a) - np.mean(b)), t95(dof) * se
 
 
-def report(name: str, task: dict, folder: Path, walls: dict[tuple[str, int], float]) -> str:
+def report(name: str, task: dict, folder: Path) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,16 +138,17 @@ def report(name: str, task: dict, folder: Path, walls: dict[tuple[str, int], flo
     for variant in task["variants"]:
         curves, final, auc, sps, wall = [], [], [], [], []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
-            steps, values, speed = read_curve(path)
-            if len(steps) == 0:
+            seconds = read_wall(path.parent / "log.txt")
+            if math.isnan(seconds):
+                print(f"skipping {path.parent.name}: it did not finish", file=sys.stderr)
                 continue
+            steps, values, speed = read_curve(path)
             curve = np.interp(grid, steps, values)
             curves.append(curve)
             final.append(curve[grid >= 0.9 * task["budget"]].mean())
             auc.append(curve.mean())
             sps.append(speed)
-            seed = int(path.parent.name.split("__")[1])
-            wall.append(walls.get((variant, seed), float("nan")))
+            wall.append(seconds)
         if not curves:
             continue
         stack = np.array(curves)
@@ -198,22 +204,16 @@ def main() -> None:
     if args.variants:
         task["variants"] = {v: task["variants"][v] for v in args.variants}
     folder = RESULTS / args.task
-    walls: dict[tuple[str, int], float] = {}
-    if (folder / "walls.csv").exists():
-        for line in (folder / "walls.csv").read_text().split():
-            v, s, w = line.split(",")
-            walls[v, int(s)] = float(w)
     if not args.report_only:
         jobs = [(v, s) for s in args.seeds for v in task["variants"]]
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = [pool.submit(run_one, task, v, s, folder / f"{v}__{s}") for v, s in jobs]
             for future in futures:
-                variant, seed, wall, code = future.result()
-                walls[variant, seed] = wall
-                status = "ok" if code == 0 else f"FAILED ({code}), see log.txt"
-                print(f"{args.task} {variant} seed {seed}: {wall:.0f} s {status}", flush=True)
-        (folder / "walls.csv").write_text("".join(f"{v},{s},{w:.1f}\n" for (v, s), w in sorted(walls.items())))
-    print(report(args.task, task, folder, walls))
+                variant, seed, code = future.result()
+                log = folder / f"{variant}__{seed}" / "log.txt"
+                status = f"{read_wall(log):.0f} s ok" if code == 0 else f"FAILED ({code}), see {log}"
+                print(f"{args.task} {variant} seed {seed}: {status}", flush=True)
+    print(report(args.task, task, folder))
 
 
 if __name__ == "__main__":
