@@ -11,7 +11,9 @@ next to them:
 - results.md: per variant, the final return (the mean over the last 10% of
   the budget) +- 95% CI, its difference to `off` +- 95% CI (Welch), the area
   under the curve (the mean return over the whole budget), wall time and
-  steps/s, and litee's speed cost against `off`.
+  steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
+  same seed (run in the same invocation, so under similar load), mean +- 95%
+  CI.
 
     python bench/rl/run.py swimmer-ppo --seeds 1 2 3
     python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
@@ -136,7 +138,7 @@ def report(name: str, task: dict, folder: Path) -> str:
     rows, figure = [], plt.figure(figsize=(6, 4))
     finals, speeds = {}, {}
     for variant in task["variants"]:
-        curves, final, auc, sps, wall = [], [], [], [], []
+        curves, final, auc, sps, wall = [], [], [], {}, []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
             seconds = read_wall(path.parent / "log.txt")
             if math.isnan(seconds):
@@ -147,7 +149,7 @@ def report(name: str, task: dict, folder: Path) -> str:
             curves.append(curve)
             final.append(curve[grid >= 0.9 * task["budget"]].mean())
             auc.append(curve.mean())
-            sps.append(speed)
+            sps[int(path.parent.name.split("__")[1])] = speed
             wall.append(seconds)
         if not curves:
             continue
@@ -157,7 +159,7 @@ def report(name: str, task: dict, folder: Path) -> str:
         plt.plot(grid, mean, label=f"{variant} (n={len(curves)})")
         if len(curves) > 1:
             plt.fill_between(grid, mean - half, mean + half, alpha=0.2)
-        finals[variant], speeds[variant] = np.array(final), float(np.mean(sps))
+        finals[variant], speeds[variant] = np.array(final), sps
         rows.append((variant, len(curves), mean_ci(np.array(final)), mean_ci(np.array(auc)), np.nanmean(wall)))
     plt.xlabel("environment steps")
     plt.ylabel("episodic return (extrinsic)")
@@ -170,7 +172,7 @@ def report(name: str, task: dict, folder: Path) -> str:
         f"### {name}: {task['script']} {' '.join(task['args'])}, {task['budget']:,} steps",
         "",
         "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | AUC ± 95% CI "
-        "| wall s | steps/s | speed vs off |",
+        "| wall s | steps/s | steps/s vs off, same seed |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for variant, n, (final, final_ci), (auc, auc_ci), wall in rows:
@@ -178,11 +180,14 @@ def report(name: str, task: dict, folder: Path) -> str:
         if variant != "off" and "off" in finals and n > 1 and len(finals["off"]) > 1:
             diff, diff_ci = welch(finals[variant], finals["off"])
             versus = f"{diff:+.3g} ± {diff_ci:.3g}"
-        if variant != "off" and "off" in speeds:
-            speed = f"{speeds[variant] / speeds['off'] - 1:+.1%}"
+        paired = sorted(set(speeds[variant]) & set(speeds.get("off", {})))
+        if variant != "off" and paired:
+            cost = np.array([speeds[variant][s] / speeds["off"][s] - 1 for s in paired])
+            mean, half = mean_ci(cost)
+            speed = f"{mean:+.1%}" + (f" ± {half:.1%}" if len(paired) > 1 else "")
         lines.append(
             f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {auc:.3g} ± {auc_ci:.3g} "
-            f"| {wall:.0f} | {speeds[variant]:,.0f} | {speed} |"
+            f"| {wall:.0f} | {np.mean(list(speeds[variant].values())):,.0f} | {speed} |"
         )
     text = "\n".join(lines) + "\n"
     (folder / "results.md").write_text(text)
