@@ -202,13 +202,14 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=None, help="override the task's step budget")
     parser.add_argument("--jobs", type=int, default=2, help="runs at once (one per core)")
     parser.add_argument("--report-only", action="store_true", help="only redraw the report from existing CSVs")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where each task's folder goes")
     args = parser.parse_args()
     task = dict(TASKS[args.task])
     if args.budget:
         task["budget"] = args.budget
     if args.variants:
         task["variants"] = {v: task["variants"][v] for v in args.variants}
-    folder = RESULTS / args.task
+    folder = args.results / args.task
     if not args.report_only:
         jobs = [(v, s) for s in args.seeds for v in task["variants"]]
         with ThreadPoolExecutor(args.jobs) as pool:

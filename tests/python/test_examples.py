@@ -113,3 +113,38 @@ def test_sb3_example(algo):
         check=True,
     )
     assert f"SB3 {algo.upper()}, litee=ucb" in run.stdout and " embeddings, " in run.stdout
+
+
+def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
+    run = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "rl" / "run.py"),
+            "swimmer-ppo",
+            "--seeds",
+            "1",
+            "2",
+            "--budget",
+            "2048",
+            "--results",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    folder = tmp_path / "swimmer-ppo"
+    for variant in ["off", "litee"]:
+        for seed in [1, 2]:
+            assert (folder / f"{variant}__{seed}" / "curve.csv").stat().st_size > 0
+            assert f"swimmer-ppo {variant} seed {seed}:" in run.stdout
+    assert (folder / "curves.png").stat().st_size > 0
+    rows = [
+        line
+        for line in (folder / "results.md").read_text().splitlines()
+        if line.startswith("| off") or line.startswith("| litee")
+    ]
+    assert [row.split("|")[1:3] for row in rows] == [[" off ", " 2 "], [" litee ", " 2 "]]
+    # litee's row carries its return difference and its speed cost against off.
+    assert "±" in rows[1].split("|")[4] and "%" in rows[1].split("|")[8]
