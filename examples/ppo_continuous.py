@@ -3,7 +3,9 @@
 CleanRL's ppo_continuous_action.py, readable top to bottom, with one change:
 the vector env is wrapped in `litee.wrappers.VectorLiteeBonus`, which embeds
 each transition's next observation with the critic's penultimate layer and
-adds alpha * bonus to the reward PPO learns from. Episodic returns are the
+adds alpha * bonus to the reward PPO learns from. The next step's value
+reuses that embedding, so the critic body runs once per step, as without
+Litee. Episodic returns are the
 env's own (recorded before any reward shaping). The curve goes to a CSV and
 to TensorBoard (`tensorboard --logdir runs`).
 
@@ -107,16 +109,17 @@ class Agent(nn.Module):
     def critic_embedding(self, x):
         return self.critic_body(x)
 
-    def get_value(self, x):
-        return self.critic_head(self.critic_body(x))
+    def get_value(self, x, phi=None):
+        """V(x); `phi`, when given, is x's critic embedding, already computed."""
+        return self.critic_head(self.critic_body(x) if phi is None else phi)
 
-    def get_action_and_value(self, x, action=None):
+    def get_action_and_value(self, x, action=None, phi=None):
         action_mean = self.actor_mean(x)
         action_std = torch.exp(self.actor_logstd.expand_as(action_mean))
         probs = Normal(action_mean, action_std)
         if action is None:
             action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.get_value(x)
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.get_value(x, phi)
 
 
 def main(argv=None):
@@ -139,6 +142,10 @@ def main(argv=None):
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
 
     bonus = None
+    # The wrapper embeds every next observation, which is the observation the
+    # agent acts on at the next step: its value reuses that embedding instead
+    # of running the critic body twice (until the next update changes it).
+    next_phi = None
     if args.litee != "off":
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
@@ -153,7 +160,9 @@ def main(argv=None):
 
         @torch.no_grad()
         def embed(next_obs):
-            return agent.critic_embedding(torch.as_tensor(next_obs, dtype=torch.float32, device=device))
+            nonlocal next_phi
+            next_phi = agent.critic_embedding(torch.as_tensor(next_obs, dtype=torch.float32, device=device))
+            return next_phi
 
         envs = VectorLiteeBonus(envs, embed, bonus)
 
@@ -187,7 +196,7 @@ def main(argv=None):
             obs[step] = next_obs
             dones[step] = next_done
             with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
+                action, logprob, _, value = agent.get_action_and_value(next_obs, phi=next_phi)
                 values[step] = value.flatten()
             actions[step] = action
             logprobs[step] = logprob
@@ -203,7 +212,7 @@ def main(argv=None):
 
         # Generalized advantage estimation (on the shaped reward).
         with torch.no_grad():
-            next_value = agent.get_value(next_obs).reshape(1, -1)
+            next_value = agent.get_value(next_obs, next_phi).reshape(1, -1)
             advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
@@ -248,6 +257,7 @@ def main(argv=None):
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                 optimizer.step()
+        next_phi = None  # computed by the critic before this update
 
         sps = global_step / (time.time() - start_time)
         mean_bonus = bonus_sum / args.batch_size

@@ -42,6 +42,27 @@ def test_ppo_continuous_trains_and_writes_its_curve(tmp_path, mode):
     assert all(b > 0 for b in bonuses) if mode == "ucb" else all(b == 0 for b in bonuses)
 
 
+def test_ppo_continuous_reuses_the_bonus_embedding_for_values_exactly(tmp_path):
+    # With alpha = 0 the rewards are the env's, so the only difference from an
+    # --litee off run is that the values come from the wrapper's embeddings:
+    # a stale or misplaced embedding would change the advantages, the updates
+    # and so the returns of later rollouts.
+    args = ["--total-timesteps", "6144", "--num-steps", "1024", "--num-minibatches", "8", "--update-epochs", "2"]
+    curves = {}
+    for name, litee in [("off", ["--litee", "off"]), ("zero", ["--litee", "ucb", "--litee-alpha", "0"])]:
+        subprocess.run(
+            [sys.executable, str(ROOT / "examples" / "ppo_continuous.py"), *args, *litee]
+            + ["--output", str(tmp_path / name), "--no-progress"],
+            capture_output=True,
+            timeout=600,
+            check=True,
+        )
+        with open(tmp_path / name / "curve.csv") as f:
+            curves[name] = [r["episodic_return"] for r in csv.DictReader(f)]
+    assert sum(bool(r) for r in curves["off"]) >= 5
+    assert curves["zero"] == curves["off"]
+
+
 def load_example(name):
     spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
