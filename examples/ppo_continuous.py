@@ -1,13 +1,13 @@
 """PPO for continuous control with the Litee exploration bonus.
 
-CleanRL's ppo_continuous_action.py, readable top to bottom, with one change:
+CleanRL's ppo_continuous_action.py, readable top to bottom, with two changes:
 the vector env is wrapped in `litee.wrappers.VectorLiteeBonus`, which embeds
 each transition's next observation with the critic's penultimate layer and
-adds alpha * bonus to the reward PPO learns from. The next step's value
+adds alpha * bonus to the reward PPO learns from; and the next step's value
 reuses that embedding, so the critic body runs once per step, as without
-Litee. Episodic returns are the
-env's own (recorded before any reward shaping). The curve goes to a CSV and
-to TensorBoard (`tensorboard --logdir runs`).
+Litee. Episodic returns are the env's own (recorded before any reward
+shaping). The curve goes to a CSV and to TensorBoard (`tensorboard --logdir
+runs`).
 
     python examples/ppo_continuous.py --litee ucb --total-timesteps 200000
 """
