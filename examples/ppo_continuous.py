@@ -287,6 +287,7 @@ def main(argv=None):
         stats = bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
+    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns)}
 
 
 if __name__ == "__main__":

@@ -47,6 +47,9 @@ def parse_args(argv=None):
     p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ts", help="exploration bonus mode")
     p.add_argument("--litee-alpha", type=float, default=0.005, help="bonus coefficient")
     p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
+    p.add_argument("--litee-scope", choices=["run", "episode"], default="run", help="one A per run, or per episode")
+    p.add_argument("--litee-form", choices=["sqrt", "quadratic"], default="sqrt", help="bonus from sqrt(b) or b")
+    p.add_argument("--litee-normalize", choices=["none", "std"], default="none", help="divide by the bonuses' std")
     p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address (tcp://, ipc://)')
     p.add_argument("--litee-plus", action="store_true", help="train a Litee+ inverse-dynamics head, bonus on W_u phi")
     p.add_argument("--litee-plus-dim", type=int, default=16, help="d~, the projection's width")
@@ -114,14 +117,15 @@ class Agent(nn.Module):
     def critic_embedding(self, x):
         return self.critic_body(x)
 
-    def get_value(self, x):
-        return self.critic_head(self.critic_body(x))
+    def get_value(self, x, phi=None):
+        """V(x); `phi`, when given, is x's critic embedding, already computed."""
+        return self.critic_head(self.critic_body(x) if phi is None else phi)
 
-    def get_action_and_value(self, x, action=None):
+    def get_action_and_value(self, x, action=None, phi=None):
         probs = Categorical(logits=self.actor(x))
         if action is None:
             action = probs.sample()
-        return action, probs.log_prob(action), probs.entropy(), self.get_value(x)
+        return action, probs.log_prob(action), probs.entropy(), self.get_value(x, phi)
 
 
 def to_tensor(obs):
@@ -151,6 +155,12 @@ def main(argv=None):
     optimizer = optim.Adam(trained, lr=args.learning_rate, eps=1e-5)
 
     bonus = None
+    # The wrapper embeds every next observation, which is the observation the
+    # agent acts on at the next step: its value reuses that embedding instead
+    # of running the critic body twice (until the next update changes it). A
+    # step where an episode ends is the exception: the wrapper embedded the
+    # terminal observation, the agent acts on the reset one.
+    next_phi = None
     if args.litee != "off":
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
@@ -158,6 +168,9 @@ def main(argv=None):
             ridge=args.litee_ridge,
             alpha=args.litee_alpha,
             mode=args.litee,
+            scope=args.litee_scope,
+            form=args.litee_form,
+            normalize=args.litee_normalize,
             seed=args.seed,
             backend=args.litee_backend,
             run=run_name,
@@ -165,7 +178,9 @@ def main(argv=None):
 
         @torch.no_grad()
         def embed(next_obs):
-            return agent.critic_embedding(to_tensor(next_obs))
+            nonlocal next_phi
+            next_phi = agent.critic_embedding(to_tensor(next_obs))
+            return next_phi
 
         envs = VectorLiteeBonus(envs, embed, bonus, head=head if args.litee_plus else None)
 
@@ -201,7 +216,7 @@ def main(argv=None):
             obs[step] = next_obs
             dones[step] = next_done
             with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
+                action, logprob, _, value = agent.get_action_and_value(next_obs, phi=next_phi)
                 values[step] = value.flatten()
             actions[step] = action
             logprobs[step] = logprob
@@ -210,6 +225,7 @@ def main(argv=None):
             done = np.logical_or(terminations, truncations)
             real_next = np.array(raw_next, copy=True)
             if done.any():
+                next_phi = None
                 real_next[done] = np.stack(infos["final_obs"][done])
                 final = infos["final_info"]
                 for i in np.flatnonzero(final.get("_episode", [])):
@@ -223,7 +239,7 @@ def main(argv=None):
 
         # Generalized advantage estimation (on the shaped reward).
         with torch.no_grad():
-            next_value = agent.get_value(next_obs).reshape(1, -1)
+            next_value = agent.get_value(next_obs, next_phi).reshape(1, -1)
             advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
@@ -276,6 +292,7 @@ def main(argv=None):
                 loss.backward()
                 nn.utils.clip_grad_norm_(trained, args.max_grad_norm)
                 optimizer.step()
+        next_phi = None  # computed by the critic before this update
 
         sps = global_step / (time.time() - start_time)
         mean_bonus = bonus_sum / args.batch_size
@@ -311,6 +328,7 @@ def main(argv=None):
         share = head.num_parameters() / agent_parameters
         print(f"  litee+ head:     {head.num_parameters()} parameters ({share:.1%} of the agent's {agent_parameters})")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
+    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns)}
 
 
 if __name__ == "__main__":

@@ -36,6 +36,8 @@ ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results"
 EXAMPLES = ROOT / "examples"
 
+EPISODE_STD = ["--litee", "ucb", "--litee-scope", "episode", "--litee-normalize", "std"]
+
 TASKS = {
     "swimmer-ppo": {
         "script": "ppo_continuous.py",
@@ -49,8 +51,11 @@ TASKS = {
         "budget": 500_000,
         "variants": {
             "off": ["--litee", "off"],
-            "litee": ["--litee", "ts"],
-            "litee+": ["--litee", "ts", "--litee-plus"],
+            "litee": ["--litee", "ts", "--litee-alpha", "0.005"],
+            "litee+": ["--litee", "ts", "--litee-alpha", "0.005", "--litee-plus"],
+            "ucb-run": ["--litee", "ucb", "--litee-alpha", "0.005"],
+            "ucb-episode-std-0.001": EPISODE_STD + ["--litee-alpha", "0.001"],
+            "ucb-episode-std-0.005": EPISODE_STD + ["--litee-alpha", "0.005"],
         },
     },
     "swimmer-sac": {

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sidecar import Server
 
@@ -42,25 +43,28 @@ def test_ppo_continuous_trains_and_writes_its_curve(tmp_path, mode):
     assert all(b > 0 for b in bonuses) if mode == "ucb" else all(b == 0 for b in bonuses)
 
 
-def test_ppo_continuous_reuses_the_bonus_embedding_for_values_exactly(tmp_path):
+REUSE_RUNS = {
+    "ppo_continuous": ["--total-timesteps", "6144", "--num-steps", "1024", "--num-minibatches", "8"],
+    # DoorKey-5x5 episodes end within 250 steps: every rollout has steps where
+    # the wrapper embedded a terminal observation that the agent does not act on.
+    "ppo_sparse": ["--total-timesteps", "6144", "--num-envs", "4", "--num-steps", "256"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(REUSE_RUNS))
+def test_ppo_examples_reuse_the_bonus_embedding_for_values_exactly(tmp_path, name):
     # With alpha = 0 the rewards are the env's, so the only difference from an
     # --litee off run is that the values come from the wrapper's embeddings:
-    # a stale or misplaced embedding would change the advantages, the updates
-    # and so the returns of later rollouts.
-    args = ["--total-timesteps", "6144", "--num-steps", "1024", "--num-minibatches", "8", "--update-epochs", "2"]
-    curves = {}
-    for name, litee in [("off", ["--litee", "off"]), ("zero", ["--litee", "ucb", "--litee-alpha", "0"])]:
-        subprocess.run(
-            [sys.executable, str(ROOT / "examples" / "ppo_continuous.py"), *args, *litee]
-            + ["--output", str(tmp_path / name), "--no-progress"],
-            capture_output=True,
-            timeout=600,
-            check=True,
-        )
-        with open(tmp_path / name / "curve.csv") as f:
-            curves[name] = [r["episodic_return"] for r in csv.DictReader(f)]
-    assert sum(bool(r) for r in curves["off"]) >= 5
-    assert curves["zero"] == curves["off"]
+    # a stale or misplaced embedding would change the advantages, and so the
+    # trained weights.
+    example = load_example(name)
+    args = [*REUSE_RUNS[name], "--update-epochs", "2", "--no-progress"]
+    off = example.main([*args, "--litee", "off", "--output", str(tmp_path / "off")])
+    zero = example.main([*args, "--litee", "ucb", "--litee-alpha", "0", "--output", str(tmp_path / "zero")])
+    assert zero["bonus"].stats()["rows"] > 0 and off["bonus"] is None
+    weights = zip(off["agent"].state_dict().items(), zero["agent"].state_dict().items())
+    for (key, expected), (_, actual) in weights:
+        assert torch.equal(actual, expected), key
 
 
 def load_example(name):
