@@ -40,10 +40,7 @@ def parse_args(argv=None):
     p.add_argument("--env-id", default="Swimmer-v5")
     p.add_argument("--total-timesteps", type=int, default=200_000)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ucb", help="exploration bonus mode")
-    p.add_argument("--litee-alpha", type=float, default=0.1, help="bonus coefficient (paper, Swimmer: 0.1)")
-    p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
-    p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address (tcp://, ipc://)')
+    litee.presets.add_arguments(p, "dense")
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--num-steps", type=int, default=2048, help="steps per env per rollout")
     p.add_argument("--learning-rate", type=float, default=3e-4)
@@ -59,6 +56,8 @@ def parse_args(argv=None):
     p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__<litee>__<seed>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
     args = p.parse_args(argv)
+    args.litee_config = litee.presets.from_arguments(args)  # None for --litee off
+    args.litee = args.litee_config["mode"] if args.litee_config else "off"
     args.batch_size = args.num_envs * args.num_steps
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = max(1, args.total_timesteps // args.batch_size)
@@ -150,9 +149,7 @@ def main(argv=None):
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
             dim=64,
-            ridge=args.litee_ridge,
-            alpha=args.litee_alpha,
-            mode=args.litee,
+            **args.litee_config,
             seed=args.seed,
             backend=args.litee_backend,
             run=run_name,

@@ -44,13 +44,7 @@ def parse_args(argv=None):
     p.add_argument("--env-id", default="MiniGrid-DoorKey-5x5-v0")
     p.add_argument("--total-timesteps", type=int, default=150_000)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ts", help="exploration bonus mode")
-    p.add_argument("--litee-alpha", type=float, default=0.005, help="bonus coefficient")
-    p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
-    p.add_argument("--litee-scope", choices=["run", "episode"], default="run", help="one A per run, or per episode")
-    p.add_argument("--litee-form", choices=["sqrt", "quadratic"], default="sqrt", help="bonus from sqrt(b) or b")
-    p.add_argument("--litee-normalize", choices=["none", "std"], default="none", help="divide by the bonuses' std")
-    p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address (tcp://, ipc://)')
+    litee.presets.add_arguments(p, "sparse")
     p.add_argument("--litee-plus", action="store_true", help="train a Litee+ inverse-dynamics head, bonus on W_u phi")
     p.add_argument("--litee-plus-dim", type=int, default=16, help="d~, the projection's width")
     p.add_argument("--idm-coef", type=float, default=1.0, help="weight of the inverse-dynamics loss")
@@ -69,6 +63,8 @@ def parse_args(argv=None):
     p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__<variant>__<seed>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
     args = p.parse_args(argv)
+    args.litee_config = litee.presets.from_arguments(args)  # None for --litee off
+    args.litee = args.litee_config["mode"] if args.litee_config else "off"
     if args.litee_plus and args.litee == "off":
         p.error("--litee-plus needs a bonus: --litee ucb or ts")
     args.batch_size = args.num_envs * args.num_steps
@@ -165,12 +161,7 @@ def main(argv=None):
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
             dim=args.litee_plus_dim if args.litee_plus else 64,
-            ridge=args.litee_ridge,
-            alpha=args.litee_alpha,
-            mode=args.litee,
-            scope=args.litee_scope,
-            form=args.litee_form,
-            normalize=args.litee_normalize,
+            **args.litee_config,
             seed=args.seed,
             backend=args.litee_backend,
             run=run_name,

@@ -19,6 +19,7 @@ import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.env_util import make_vec_env
 
+import litee
 from litee.sb3 import LiteeVecEnv, critic_embedding
 
 
@@ -28,30 +29,28 @@ def main(argv=None):
     p.add_argument("--env-id", default="Swimmer-v5")
     p.add_argument("--total-timesteps", type=int, default=100_000)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ucb")
-    p.add_argument("--litee-alpha", type=float, default=0.1)
-    p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address')
+    litee.presets.add_arguments(p, "dense")
     args = p.parse_args(argv)
+    config = litee.presets.from_arguments(args)  # None for --litee off
     torch.set_num_threads(1)
 
     venv = make_vec_env(args.env_id, n_envs=1 if args.algo == "sac" else 4, seed=args.seed)
     algo = PPO if args.algo == "ppo" else SAC
     model = algo("MlpPolicy", venv, seed=args.seed, device="cpu")
-    if args.litee != "off":
+    if config is not None:
         run = None if args.litee_backend == "embedded" else f"sb3-{args.algo}-{os.getpid()}"
         embed = critic_embedding(model)
         model.set_env(
-            LiteeVecEnv(
-                model.get_env(), embed, alpha=args.litee_alpha, mode=args.litee, backend=args.litee_backend, run=run
-            )
+            LiteeVecEnv(model.get_env(), embed, **config, seed=args.seed, backend=args.litee_backend, run=run)
         )
     model.learn(total_timesteps=args.total_timesteps)
 
     returns = [info["r"] for info in model.ep_info_buffer]
     final = f"{np.mean(returns):.2f}" if returns else "n/a (no episode finished)"
-    print(f"\n{args.env_id}, SB3 {args.algo.upper()}, litee={args.litee}, seed {args.seed}")
+    variant = config["mode"] if config else "off"
+    print(f"\n{args.env_id}, SB3 {args.algo.upper()}, litee={variant}, seed {args.seed}")
     print(f"  episodic return: {final} (mean of the last {len(returns)} episodes, extrinsic)")
-    if args.litee != "off":
+    if config is not None:
         stats = model.get_env().bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
 

@@ -37,10 +37,7 @@ def parse_args(argv=None):
     p.add_argument("--env-id", default="Swimmer-v5")
     p.add_argument("--total-timesteps", type=int, default=100_000)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--litee", choices=["off", "ucb", "ts"], default="ucb", help="exploration bonus mode")
-    p.add_argument("--litee-alpha", type=float, default=0.1, help="bonus coefficient (paper, Swimmer: 0.1)")
-    p.add_argument("--litee-ridge", type=float, default=1.0, help="ridge lambda of A = lambda*I + sum phi phi^T")
-    p.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address (tcp://, ipc://)')
+    litee.presets.add_arguments(p, "dense")
     p.add_argument("--buffer-size", type=int, default=1_000_000)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--tau", type=float, default=0.005)
@@ -55,7 +52,10 @@ def parse_args(argv=None):
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__td3-<litee>__<seed>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    args.litee_config = litee.presets.from_arguments(args)  # None for --litee off
+    args.litee = args.litee_config["mode"] if args.litee_config else "off"
+    return args
 
 
 class ReplayBuffer:
@@ -144,9 +144,7 @@ def main(argv=None):
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
             dim=256,
-            ridge=args.litee_ridge,
-            alpha=args.litee_alpha,
-            mode=args.litee,
+            **args.litee_config,
             seed=args.seed,
             backend=args.litee_backend,
             run=run_name,

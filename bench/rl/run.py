@@ -43,7 +43,11 @@ TASKS = {
         "script": "ppo_continuous.py",
         "args": ["--env-id", "Swimmer-v5"],
         "budget": 200_000,
-        "variants": {"off": ["--litee", "off"], "litee": ["--litee", "ucb", "--litee-alpha", "0.1"]},
+        "variants": {
+            "off": ["--litee", "off"],
+            "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
+            "dense": ["--litee-preset", "dense"],
+        },
     },
     "doorkey8-ppo": {
         "script": "ppo_sparse.py",
@@ -51,18 +55,38 @@ TASKS = {
         "budget": 500_000,
         "variants": {
             "off": ["--litee", "off"],
+            "sparse": ["--litee-preset", "sparse"],
             "litee": ["--litee", "ts", "--litee-alpha", "0.005"],
             "litee+": ["--litee", "ts", "--litee-alpha", "0.005", "--litee-plus"],
             "ucb-run": ["--litee", "ucb", "--litee-alpha", "0.005"],
             "ucb-episode-std-0.001": EPISODE_STD + ["--litee-alpha", "0.001"],
             "ucb-episode-std-0.005": EPISODE_STD + ["--litee-alpha", "0.005"],
+            "ts-0.02": ["--litee", "ts", "--litee-alpha", "0.02"],
+            "ts-0.05": ["--litee", "ts", "--litee-alpha", "0.05"],
+            "ts-episode-0.005": ["--litee", "ts", "--litee-scope", "episode", "--litee-alpha", "0.005"],
         },
     },
     "swimmer-sac": {
         "script": "sac_continuous.py",
         "args": ["--env-id", "Swimmer-v5"],
         "budget": 30_000,
-        "variants": {"off": ["--litee", "off"], "litee": ["--litee", "ucb", "--litee-alpha", "0.1"]},
+        "variants": {
+            "off": ["--litee", "off"],
+            "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
+            "dense": ["--litee-preset", "dense"],
+        },
+    },
+    # The report: plain PPO solves DoorKey-6x6 at 400k frames, and a
+    # run-scope UCB bonus at alpha 0.05 stopped two of three seeds solving.
+    "doorkey6-ppo": {
+        "script": "ppo_sparse.py",
+        "args": ["--env-id", "MiniGrid-DoorKey-6x6-v0"],
+        "budget": 400_000,
+        "variants": {
+            "off": ["--litee", "off"],
+            "sparse": ["--litee-preset", "sparse"],
+            "ucb-0.05": ["--litee", "ucb", "--litee-alpha", "0.05"],
+        },
     },
 }
 

@@ -9,10 +9,13 @@ in a shared litee-server (`backend="tcp://HOST:PORT"`, `run="name"`).
     bonus = litee.Bonus(dim=64, alpha=0.1)
     out = bonus.observe(embeddings)      # (B, 64) float32 or float64
     shaped = rewards + out.reward
+
+Named settings chosen by a measured study: `litee.Bonus(dim=64, **litee.presets.sparse())`.
 """
 
+from litee import presets
 from litee._bonus import Bonus, Bonuses, ServerUnavailable
 from litee._engine import STATE_VERSION, LiteeError
 
-__all__ = ["Bonus", "Bonuses", "LiteeError", "STATE_VERSION", "ServerUnavailable"]
+__all__ = ["Bonus", "Bonuses", "LiteeError", "STATE_VERSION", "ServerUnavailable", "presets"]
 __version__ = "0.1.0"

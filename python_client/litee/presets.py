@@ -1,0 +1,90 @@
+"""Named Bonus settings, each chosen by the study in `bench/rl` (README, "Presets").
+
+A preset is a plain dict of `litee.Bonus` settings (all but `dim`), so it goes
+anywhere a Bonus config goes: the constructor, either backend, the wrappers'
+`**config`, the Stable-Baselines3 VecEnv. Keyword overrides replace single
+settings.
+
+    bonus = litee.Bonus(dim=64, **litee.presets.sparse())
+    envs = VectorLiteeBonus(envs, embed_fn, **litee.presets.dense(alpha=0.05))
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+SETTINGS = ("ridge", "alpha", "mode", "scope", "form", "normalize", "seed")
+"""The Bonus settings a preset fixes or an override may replace."""
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    # Sparse rewards, on-policy (PPO on MiniGrid). Thompson draws are zero-mean,
+    # so they never pay the agent to stay away from the goal, and in run scope
+    # their size shrinks as the covariance fills.
+    "sparse": {"ridge": 1.0, "alpha": 0.005, "mode": "ts", "scope": "run", "form": "sqrt", "normalize": "none"},
+    # Dense rewards (MuJoCo, PPO or SAC): a small optimistic bonus that shrinks
+    # as the covariance fills, too small to pull the agent off the env reward.
+    "dense": {"ridge": 1.0, "alpha": 0.02, "mode": "ucb", "scope": "run", "form": "sqrt", "normalize": "none"},
+}
+
+NAMES = tuple(_PRESETS)
+"""The presets, by name."""
+
+
+def get(name: str, **overrides: Any) -> dict[str, Any]:
+    """The preset `name` with `overrides` applied; an override of None keeps the preset's value.
+
+    Raises ValueError for an unknown preset and TypeError for an unknown setting.
+    """
+    if name not in _PRESETS:
+        raise ValueError(f"unknown litee preset {name!r}; the presets are {', '.join(NAMES)}")
+    unknown = sorted(set(overrides) - set(SETTINGS))
+    if unknown:
+        raise TypeError(f"not a preset setting: {', '.join(unknown)} (the settings are {', '.join(SETTINGS)})")
+    return {**_PRESETS[name], **{key: value for key, value in overrides.items() if value is not None}}
+
+
+def sparse(**overrides: Any) -> dict[str, Any]:
+    """Settings for sparse-reward tasks, such as PPO on MiniGrid."""
+    return get("sparse", **overrides)
+
+
+def dense(**overrides: Any) -> dict[str, Any]:
+    """Settings for dense-reward tasks, such as PPO or SAC on MuJoCo."""
+    return get("dense", **overrides)
+
+
+def add_arguments(parser: argparse.ArgumentParser, preset: str) -> None:
+    """Adds the `--litee*` options of the examples to `parser`, defaulting to the preset `preset`.
+
+    `--litee-preset` picks the preset; `--litee` (off, ucb, ts), `--litee-alpha`,
+    `--litee-ridge`, `--litee-scope`, `--litee-form` and `--litee-normalize`
+    replace its settings one by one; `--litee-backend` is "embedded" or a
+    litee-server address. `from_arguments` turns the parsed options into
+    Bonus settings.
+    """
+    get(preset)  # an unknown default is the caller's bug: fail at once
+    group = parser.add_argument_group("litee", "the exploration bonus; unset options take the preset's value")
+    group.add_argument("--litee", choices=["off", "ucb", "ts"], default=None, help="bonus mode, or off for none")
+    group.add_argument("--litee-preset", choices=NAMES, default=preset, help="named settings (default: %(default)s)")
+    group.add_argument("--litee-alpha", type=float, default=None, help="bonus coefficient alpha")
+    group.add_argument("--litee-ridge", type=float, default=None, help="lambda of A = lambda*I + sum phi phi^T")
+    group.add_argument("--litee-scope", choices=["run", "episode"], default=None, help="one A per run, or per episode")
+    group.add_argument("--litee-form", choices=["sqrt", "quadratic"], default=None, help="bonus from sqrt(b) or b")
+    group.add_argument("--litee-normalize", choices=["none", "std"], default=None, help="divide by the bonuses' std")
+    group.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address')
+
+
+def from_arguments(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The Bonus settings that options added by `add_arguments` name; None for `--litee off`."""
+    if args.litee == "off":
+        return None
+    return get(
+        args.litee_preset,
+        mode=args.litee,
+        alpha=args.litee_alpha,
+        ridge=args.litee_ridge,
+        scope=args.litee_scope,
+        form=args.litee_form,
+        normalize=args.litee_normalize,
+    )

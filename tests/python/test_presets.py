@@ -1,0 +1,82 @@
+"""Named presets: plain Bonus settings that every backend, wrapper and example takes."""
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import litee
+from litee.wrappers import VectorLiteeBonus
+
+from oracle import Oracle
+from sidecar import Server
+
+
+def test_presets_are_complete_bonus_settings():
+    for name in litee.presets.NAMES:
+        settings = litee.presets.get(name)
+        assert set(settings) == set(litee.presets.SETTINGS) - {"seed"}
+        assert litee.Bonus(dim=8, **settings).config == {"dim": 8, "seed": 0, **settings}
+    assert litee.presets.sparse() == litee.presets.get("sparse")
+    assert litee.presets.dense() == litee.presets.get("dense")
+
+
+def test_overrides_replace_single_settings_and_none_keeps_the_preset():
+    assert litee.presets.sparse(alpha=0.5, scope="episode") == {
+        **litee.presets.sparse(),
+        "alpha": 0.5,
+        "scope": "episode",
+    }
+    assert litee.presets.dense(alpha=None) == litee.presets.dense()
+    first = litee.presets.sparse()
+    first["alpha"] = 9.0
+    assert litee.presets.sparse()["alpha"] != 9.0  # each call is a fresh dict
+
+
+def test_unknown_names_and_settings_are_named_in_the_error():
+    with pytest.raises(ValueError, match="unknown litee preset 'spares'.*sparse, dense"):
+        litee.presets.get("spares")
+    with pytest.raises(TypeError, match="not a preset setting: alpah"):
+        litee.presets.sparse(alpah=0.1)
+    with pytest.raises(litee.LiteeError, match="alpha"):
+        litee.Bonus(dim=4, **litee.presets.dense(alpha=-1.0))
+
+
+def test_a_preset_means_the_same_bonus_embedded_and_on_a_server(tmp_path):
+    rows = np.random.default_rng(3).normal(size=(40, 6))
+    settings = litee.presets.sparse(seed=7)
+    embedded = litee.Bonus(dim=6, **settings).observe(rows)
+    with Server("--bind", f"ipc://{tmp_path}/s.sock"):
+        with litee.Bonus(dim=6, **settings, backend=f"ipc://{tmp_path}/s.sock", run="preset") as remote:
+            served = remote.observe(rows)
+    np.testing.assert_array_equal(served.reward, embedded.reward)
+    expected = Oracle(dim=6, **litee.presets.dense()).observe(rows)[2]
+    np.testing.assert_allclose(litee.Bonus(dim=6, **litee.presets.dense()).observe(rows).reward, expected, rtol=1e-9)
+
+
+def test_the_vector_wrapper_takes_a_preset_as_its_config():
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 2)
+    wrapped = VectorLiteeBonus(envs, lambda obs: obs, **litee.presets.dense(alpha=0.3))
+    wrapped.reset(seed=0)
+    _, _, _, _, infos = wrapped.step(np.zeros(2, dtype=np.int64))
+    assert wrapped.bonus.config["alpha"] == 0.3 and np.all(infos["litee_bonus"] > 0)
+
+
+def parse(preset, argv):
+    parser = argparse.ArgumentParser()
+    litee.presets.add_arguments(parser, preset)
+    return litee.presets.from_arguments(parser.parse_args(argv))
+
+
+def test_command_line_options_pick_a_preset_and_override_it():
+    assert parse("sparse", []) == litee.presets.sparse()
+    assert parse("sparse", ["--litee-preset", "dense"]) == litee.presets.dense()
+    assert parse("dense", ["--litee", "ts", "--litee-alpha", "0.2", "--litee-normalize", "std"]) == (
+        litee.presets.dense(mode="ts", alpha=0.2, normalize="std")
+    )
+    assert parse("dense", ["--litee", "off"]) is None
+    with pytest.raises(SystemExit):
+        parse("dense", ["--litee-preset", "nope"])
+    with pytest.raises(ValueError, match="unknown litee preset"):
+        parse("nope", [])
