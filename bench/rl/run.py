@@ -9,7 +9,8 @@ next to them:
 - curves.png: the mean extrinsic episodic return of each variant against
   steps, with its 95% confidence band over seeds (Student t);
 - results.md: per variant, the final return (the mean over the last 10% of
-  the budget) +- 95% CI, its difference to `off` +- 95% CI (Welch), the area
+  the budget) +- 95% CI, its difference to `off` +- 95% CI (Welch) and the
+  verdict it supports (gain or loss when the interval excludes 0), the area
   under the curve (the mean return over the whole budget), wall time and
   steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
   same seed (run in the same invocation, so under similar load), mean +- 95%
@@ -55,8 +56,7 @@ TASKS = {
         "budget": 500_000,
         "variants": {
             "off": ["--litee", "off"],
-            "sparse": ["--litee-preset", "sparse"],
-            "litee": ["--litee", "ts", "--litee-alpha", "0.005"],
+            "sparse": ["--litee-preset", "sparse"],  # ts, alpha 0.005, run scope
             "litee+": ["--litee", "ts", "--litee-alpha", "0.005", "--litee-plus"],
             "ucb-run": ["--litee", "ucb", "--litee-alpha", "0.005"],
             "ucb-episode-std-0.001": EPISODE_STD + ["--litee-alpha", "0.001"],
@@ -200,22 +200,23 @@ def report(name: str, task: dict, folder: Path) -> str:
     lines = [
         f"### {name}: {task['script']} {' '.join(task['args'])}, {task['budget']:,} steps",
         "",
-        "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | AUC ± 95% CI "
+        "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | verdict | AUC ± 95% CI "
         "| wall s | steps/s | steps/s vs off, same seed |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for variant, n, (final, final_ci), (auc, auc_ci), wall in rows:
-        versus, speed = "—", "—"
+        versus, verdict, speed = "—", "—", "—"
         if variant != "off" and "off" in finals and n > 1 and len(finals["off"]) > 1:
             diff, diff_ci = welch(finals[variant], finals["off"])
             versus = f"{diff:+.3g} ± {diff_ci:.3g}"
+            verdict = "gain" if diff - diff_ci > 0 else "loss" if diff + diff_ci < 0 else "no clear difference"
         paired = sorted(set(speeds[variant]) & set(speeds.get("off", {})))
         if variant != "off" and paired:
             cost = np.array([speeds[variant][s] / speeds["off"][s] - 1 for s in paired])
             mean, half = mean_ci(cost)
             speed = f"{mean:+.1%}" + (f" ± {half:.1%}" if len(paired) > 1 else "")
         lines.append(
-            f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {auc:.3g} ± {auc_ci:.3g} "
+            f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {verdict} | {auc:.3g} ± {auc_ci:.3g} "
             f"| {wall:.0f} | {np.mean(list(speeds[variant].values())):,.0f} | {speed} |"
         )
     text = "\n".join(lines) + "\n"

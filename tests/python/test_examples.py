@@ -151,6 +151,9 @@ def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
             "2",
             "--budget",
             "2048",
+            "--variants",
+            "off",
+            "litee",
             "--results",
             str(tmp_path),
         ],
@@ -171,5 +174,6 @@ def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
         if line.startswith("| off") or line.startswith("| litee")
     ]
     assert [row.split("|")[1:3] for row in rows] == [[" off ", " 2 "], [" litee ", " 2 "]]
-    # litee's row carries its return difference and its speed cost against off.
-    assert "±" in rows[1].split("|")[4] and "%" in rows[1].split("|")[8]
+    # litee's row carries its return difference, the verdict and its speed cost against off.
+    cells = rows[1].split("|")
+    assert "±" in cells[4] and cells[5].strip() in {"gain", "loss", "no clear difference"} and "%" in cells[9]
