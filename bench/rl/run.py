@@ -7,14 +7,15 @@ bench/rl/results/<task>/<variant>__<seed>/curve.csv. The report then writes,
 next to them:
 
 - curves.png: the mean extrinsic episodic return of each variant against
-  steps, with its 95% confidence band over seeds (Student t);
+  steps, with its 95% confidence band over seeds (Student t) for variants
+  with at least 5 seeds (fewer, a pilot, is a dotted line);
 - results.md: per variant, the final return (the mean over the last 10% of
   the budget) +- 95% CI, its difference to `off` +- 95% CI (Welch) and the
   verdict it supports (gain or loss when the interval excludes 0), the area
   under the curve (the mean return over the whole budget), wall time and
   steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
-  same seed (run in the same invocation, so under similar load), mean +- 95%
-  CI.
+  same seed, where both ran in the same invocation (side by side, so under
+  similar load; each run records its invocation), mean +- 95% CI.
 
     python bench/rl/run.py swimmer-ppo --seeds 1 2 3
     python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
@@ -25,9 +26,11 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import os
 import re
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -90,6 +93,9 @@ TASKS = {
     },
 }
 
+# Variants with fewer seeds (pilots) are drawn without their confidence band.
+BAND_SEEDS = 5
+
 # Two-sided 95% Student t quantiles by degrees of freedom.
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
 
@@ -98,8 +104,9 @@ def t95(dof: float) -> float:
     return T95.get(int(dof), 1.96) if dof >= 1 else float("nan")
 
 
-def run_one(task: dict, variant: str, seed: int, out: Path) -> tuple[str, int, int]:
+def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> tuple[str, int, int]:
     out.mkdir(parents=True, exist_ok=True)
+    (out / "invocation").write_text(invocation + "\n")
     command = [
         sys.executable,
         str(EXAMPLES / task["script"]),
@@ -122,6 +129,12 @@ def read_wall(log: Path) -> float:
     """The training wall time the example printed in its summary (nan for an unfinished run)."""
     found = re.search(r"^  steps: +\d+ in (\d+)s", log.read_text(errors="replace"), re.MULTILINE)
     return float(found.group(1)) if found else float("nan")
+
+
+def read_invocation(run: Path) -> str | None:
+    """Which runner invocation made the run (None when not recorded)."""
+    marker = run / "invocation"
+    return marker.read_text().strip() if marker.exists() else None
 
 
 def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -178,22 +191,24 @@ def report(name: str, task: dict, folder: Path) -> str:
             curves.append(curve)
             final.append(curve[grid >= 0.9 * task["budget"]].mean())
             auc.append(curve.mean())
-            sps[int(path.parent.name.split("__")[1])] = speed
+            sps[int(path.parent.name.split("__")[1])] = (speed, read_invocation(path.parent))
             wall.append(seconds)
         if not curves:
             continue
         stack = np.array(curves)
         mean = stack.mean(0)
         half = np.array([mean_ci(stack[:, i])[1] for i in range(len(grid))])
-        plt.plot(grid, mean, label=f"{variant} (n={len(curves)})")
-        if len(curves) > 1:
+        if len(curves) >= BAND_SEEDS:
+            plt.plot(grid, mean, label=f"{variant} (n={len(curves)})")
             plt.fill_between(grid, mean - half, mean + half, alpha=0.2)
+        else:  # a pilot: its interval would swamp the figure
+            plt.plot(grid, mean, linestyle=":", linewidth=1, label=f"{variant} (n={len(curves)}, no band)")
         finals[variant], speeds[variant] = np.array(final), sps
         rows.append((variant, len(curves), mean_ci(np.array(final)), mean_ci(np.array(auc)), np.nanmean(wall)))
     plt.xlabel("environment steps")
     plt.ylabel("episodic return (extrinsic)")
     plt.title(name)
-    plt.legend()
+    plt.legend(fontsize="small")
     plt.tight_layout()
     figure.savefig(folder / "curves.png", dpi=110)
 
@@ -201,7 +216,7 @@ def report(name: str, task: dict, folder: Path) -> str:
         f"### {name}: {task['script']} {' '.join(task['args'])}, {task['budget']:,} steps",
         "",
         "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | verdict | AUC ± 95% CI "
-        "| wall s | steps/s | steps/s vs off, same seed |",
+        "| wall s | steps/s | steps/s vs off, same seed and invocation |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for variant, n, (final, final_ci), (auc, auc_ci), wall in rows:
@@ -210,14 +225,16 @@ def report(name: str, task: dict, folder: Path) -> str:
             diff, diff_ci = welch(finals[variant], finals["off"])
             versus = f"{diff:+.3g} ± {diff_ci:.3g}"
             verdict = "gain" if diff - diff_ci > 0 else "loss" if diff + diff_ci < 0 else "no clear difference"
-        paired = sorted(set(speeds[variant]) & set(speeds.get("off", {})))
+        # Steps/s are compared only between runs of one invocation: they ran side by side.
+        off = speeds.get("off", {})
+        paired = [s for s, (_, made) in speeds[variant].items() if made and s in off and off[s][1] == made]
         if variant != "off" and paired:
-            cost = np.array([speeds[variant][s] / speeds["off"][s] - 1 for s in paired])
+            cost = np.array([speeds[variant][s][0] / off[s][0] - 1 for s in paired])
             mean, half = mean_ci(cost)
             speed = f"{mean:+.1%}" + (f" ± {half:.1%}" if len(paired) > 1 else "")
         lines.append(
             f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {verdict} | {auc:.3g} ± {auc_ci:.3g} "
-            f"| {wall:.0f} | {np.mean(list(speeds[variant].values())):,.0f} | {speed} |"
+            f"| {wall:.0f} | {np.mean([sps for sps, _ in speeds[variant].values()]):,.0f} | {speed} |"
         )
     text = "\n".join(lines) + "\n"
     (folder / "results.md").write_text(text)
@@ -228,7 +245,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", choices=sorted(TASKS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
-    parser.add_argument("--variants", nargs="+", default=None, help="a subset of the task's variants")
+    parser.add_argument("--variants", nargs="+", default=None, help="run only these variants (all are reported)")
     parser.add_argument("--budget", type=int, default=None, help="override the task's step budget")
     parser.add_argument("--jobs", type=int, default=2, help="runs at once (one per core)")
     parser.add_argument("--report-only", action="store_true", help="only redraw the report from existing CSVs")
@@ -237,13 +254,15 @@ def main() -> None:
     task = dict(TASKS[args.task])
     if args.budget:
         task["budget"] = args.budget
-    if args.variants:
-        task["variants"] = {v: task["variants"][v] for v in args.variants}
+    unknown = sorted(set(args.variants or []) - set(task["variants"]))
+    if unknown:
+        parser.error(f"{args.task} has no variant {', '.join(unknown)} (it has {', '.join(task['variants'])})")
     folder = args.results / args.task
     if not args.report_only:
-        jobs = [(v, s) for s in args.seeds for v in task["variants"]]
+        invocation = f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+        jobs = [(v, s) for s in args.seeds for v in args.variants or task["variants"]]
         with ThreadPoolExecutor(args.jobs) as pool:
-            futures = [pool.submit(run_one, task, v, s, folder / f"{v}__{s}") for v, s in jobs]
+            futures = [pool.submit(run_one, task, v, s, folder / f"{v}__{s}", invocation) for v, s in jobs]
             for future in futures:
                 variant, seed, code = future.result()
                 log = folder / f"{variant}__{seed}" / "log.txt"

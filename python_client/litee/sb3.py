@@ -1,7 +1,7 @@
 """Litee for Stable-Baselines3: a VecEnv wrapper and the critic's embedding.
 
     model = PPO("MlpPolicy", venv)
-    model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), alpha=0.1))
+    model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), **litee.presets.dense()))
     model.learn(100_000)
 
 SB3 resets a finished sub-env inside `step`, so the observation it returns
