@@ -315,6 +315,7 @@ def main(argv=None):
     if bonus is not None:
         stats = bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
+        print(f"  litee settings:  {args.litee_preset} preset, as used: {args.litee_config}")
     if args.litee_plus:
         share = head.num_parameters() / agent_parameters
         print(f"  litee+ head:     {head.num_parameters()} parameters ({share:.1%} of the agent's {agent_parameters})")

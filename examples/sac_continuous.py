@@ -270,6 +270,7 @@ def main(argv=None):
     if bonus is not None:
         stats = bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
+        print(f"  litee settings:  {args.litee_preset} preset, as used: {args.litee_config}")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
     return {"buffer": buffer, "bonus": bonus, "recent_returns": list(recent_returns)}
 

@@ -67,6 +67,8 @@ TASKS = {
             "ts-0.02": ["--litee", "ts", "--litee-alpha", "0.02"],
             "ts-0.05": ["--litee", "ts", "--litee-alpha", "0.05"],
             "ts-episode-0.005": ["--litee", "ts", "--litee-scope", "episode", "--litee-alpha", "0.005"],
+            "ts-quadratic-0.005": ["--litee", "ts", "--litee-form", "quadratic", "--litee-alpha", "0.005"],
+            "ts-std-0.005": ["--litee", "ts", "--litee-normalize", "std", "--litee-alpha", "0.005"],
         },
     },
     "swimmer-sac": {
