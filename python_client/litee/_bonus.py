@@ -30,6 +30,8 @@ def _as_rows(embeddings: Any) -> np.ndarray:
 def _as_ids(env_ids: Any) -> np.ndarray | None:
     if env_ids is None:
         return None
+    if isinstance(env_ids, np.ndarray) and env_ids.dtype == np.uint64 and env_ids.ndim == 1:
+        return np.ascontiguousarray(env_ids)  # the wrappers' own ids: nothing to check
     ids = np.asarray(env_ids)
     if ids.ndim == 0:
         ids = ids.reshape(1)

@@ -158,6 +158,7 @@ class VectorLiteeBonus(VectorWrapper):
         self._holder = _BonusHolder(bonus, config)
         self._autoreset = AutoresetMode(env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
         self._resetting = np.zeros(self.num_envs, dtype=bool)
+        self._env_ids = np.arange(self.num_envs, dtype=np.uint64)
 
     @property
     def bonus(self) -> Bonus | None:
@@ -176,21 +177,25 @@ class VectorLiteeBonus(VectorWrapper):
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
         done = np.logical_or(terminations, truncations)
         next_obs = obs
-        if self._autoreset == AutoresetMode.SAME_STEP and done.any():
-            next_obs = _replace_rows(obs, done, infos["final_obs"])
-        observed = ~self._resetting if self._autoreset == AutoresetMode.NEXT_STEP else np.ones(self.num_envs, bool)
+        if self._autoreset == AutoresetMode.SAME_STEP:
+            observed = np.ones(self.num_envs, dtype=bool)
+            if done.any():
+                next_obs = _replace_rows(obs, done, infos["final_obs"])
+        else:
+            observed = ~self._resetting
 
         embeddings = _embed(self.embed_fn, next_obs, self.head)
         bonus = self._holder.get(embeddings)
-        deltas = np.zeros(self.num_envs, dtype=np.float64)
-        ids = np.flatnonzero(observed)
-        if ids.size:
-            rows = embeddings if ids.size == self.num_envs else embeddings[ids]
-            out = (bonus.observe if self.update else bonus.query)(rows, ids)
-            deltas[ids] = out.reward
-        finished = np.flatnonzero(done & observed)
-        if finished.size:
-            bonus.end_episodes(finished)
+        learn = bonus.observe if self.update else bonus.query
+        if observed.all():  # the usual step: every sub-env, no gathering or scattering
+            deltas = learn(embeddings, self._env_ids).reward
+        else:
+            deltas = np.zeros(self.num_envs, dtype=np.float64)
+            if observed.any():
+                deltas[observed] = learn(embeddings[observed], self._env_ids[observed]).reward
+        finished = done & observed
+        if finished.any():
+            bonus.end_episodes(self._env_ids[finished])
         self._resetting = done
 
         infos = dict(infos)
