@@ -31,7 +31,7 @@ def _as_ids(env_ids: Any) -> np.ndarray | None:
     if env_ids is None:
         return None
     if isinstance(env_ids, np.ndarray) and env_ids.dtype == np.uint64 and env_ids.ndim == 1:
-        return np.ascontiguousarray(env_ids)  # the wrappers' own ids: nothing to check
+        return np.ascontiguousarray(env_ids)  # unsigned and 1-D: nothing left to check here
     ids = np.asarray(env_ids)
     if ids.ndim == 0:
         ids = ids.reshape(1)
