@@ -19,8 +19,8 @@ SETTINGS = ("ridge", "alpha", "mode", "scope", "form", "normalize", "seed")
 
 _PRESETS: dict[str, dict[str, Any]] = {
     # Sparse rewards, on-policy (PPO on MiniGrid). Thompson draws are zero-mean,
-    # so they never pay the agent to stay away from the goal, and in run scope
-    # their size shrinks as the covariance fills.
+    # so on average they do not pay the agent to wander instead of reaching
+    # the goal, and in run scope their size shrinks as the covariance fills.
     "sparse": {"ridge": 1.0, "alpha": 0.005, "mode": "ts", "scope": "run", "form": "sqrt", "normalize": "none"},
     # Dense rewards (MuJoCo, PPO or SAC): a small optimistic bonus that shrinks
     # as the covariance fills, too small to pull the agent off the env reward.
