@@ -7,7 +7,7 @@ steps/s is the last figure of its curve (steps over wall time, updates
 included). The cost is the paired ratio litee / off - 1 of each repeat, mean
 and 95% CI (Student t).
 
-    python bench/bench_overhead.py              # both PPO examples, 5 repeats
+    python bench/bench_overhead.py              # both PPO examples, 6 repeats
     python bench/bench_overhead.py --repeats 3 --examples ppo_sparse
 """
 
@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 RUNS = {
-    "ppo_continuous": ["--env-id", "Swimmer-v5", "--total-timesteps", "20480"],
+    "ppo_continuous": ["--env-id", "Swimmer-v5", "--total-timesteps", "30720"],
     "ppo_sparse": ["--env-id", "MiniGrid-DoorKey-8x8-v0", "--total-timesteps", "81920"],
 }
 
@@ -42,7 +42,7 @@ def steps_per_second(example: str, litee: list[str], folder: Path) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=6)
     parser.add_argument("--examples", nargs="+", choices=sorted(RUNS), default=sorted(RUNS))
     args = parser.parse_args()
     print(f"{'example':<16} {'off steps/s':>12} {'litee steps/s':>14} {'cost ± 95% CI':>16}")
@@ -53,6 +53,8 @@ def main() -> None:
                 off.append(steps_per_second(example, ["--litee", "off"], Path(scratch) / f"{example}-off-{repeat}"))
                 on.append(steps_per_second(example, [], Path(scratch) / f"{example}-on-{repeat}"))
             cost = np.array(on) / np.array(off) - 1
+            pairs = ", ".join(f"{a:,.0f}/{b:,.0f}" for a, b in zip(on, off))
+            print(f"  {example} repeats, litee/off steps/s: {pairs}", flush=True)
             half = T95.get(len(cost) - 1, 1.96) * cost.std(ddof=1) / math.sqrt(len(cost)) if len(cost) > 1 else math.nan
             print(
                 f"{example:<16} {np.mean(off):>12,.0f} {np.mean(on):>14,.0f} {cost.mean():>+9.1%} ± {half:.1%}",
