@@ -15,7 +15,8 @@ next to them:
   under the curve (the mean return over the whole budget), wall time and
   steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
   same seed, where both ran in the same invocation (side by side, so under
-  similar load; each run records its invocation), mean +- 95% CI.
+  similar load; each run records its invocation), mean +- 95% CI; then each
+  seed's final return.
 
     python bench/rl/run.py swimmer-ppo --seeds 1 2 3
     python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
@@ -180,9 +181,9 @@ def report(name: str, task: dict, folder: Path) -> str:
 
     grid = np.linspace(0, task["budget"], 101)[1:]
     rows, figure = [], plt.figure(figsize=(6, 4))
-    finals, speeds = {}, {}
+    finals, speeds, per_seed = {}, {}, {}
     for variant in task["variants"]:
-        curves, final, auc, sps, wall = [], [], [], {}, []
+        curves, final, auc, sps, wall, seeds = [], [], [], {}, [], []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
             seconds = read_wall(path.parent / "log.txt")
             if math.isnan(seconds):
@@ -193,7 +194,8 @@ def report(name: str, task: dict, folder: Path) -> str:
             curves.append(curve)
             final.append(curve[grid >= 0.9 * task["budget"]].mean())
             auc.append(curve.mean())
-            sps[int(path.parent.name.split("__")[1])] = (speed, read_invocation(path.parent))
+            seeds.append(int(path.parent.name.split("__")[1]))
+            sps[seeds[-1]] = (speed, read_invocation(path.parent))
             wall.append(seconds)
         if not curves:
             continue
@@ -206,6 +208,7 @@ def report(name: str, task: dict, folder: Path) -> str:
         else:  # a pilot: its interval would swamp the figure
             plt.plot(grid, mean, linestyle=":", linewidth=1, label=f"{variant} (n={len(curves)}, no band)")
         finals[variant], speeds[variant] = np.array(final), sps
+        per_seed[variant] = sorted(zip(seeds, final))
         rows.append((variant, len(curves), mean_ci(np.array(final)), mean_ci(np.array(auc)), np.nanmean(wall)))
     plt.xlabel("environment steps")
     plt.ylabel("episodic return (extrinsic)")
@@ -238,6 +241,8 @@ def report(name: str, task: dict, folder: Path) -> str:
             f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {verdict} | {auc:.3g} ± {auc_ci:.3g} "
             f"| {wall:.0f} | {np.mean([sps for sps, _ in speeds[variant].values()]):,.0f} | {speed} |"
         )
+    lines += ["", "Final return of each seed:", ""]
+    lines += [f"- {v}: " + ", ".join(f"{seed}: {value:.3g}" for seed, value in per_seed[v]) for v in per_seed]
     text = "\n".join(lines) + "\n"
     (folder / "results.md").write_text(text)
     return text
