@@ -1,9 +1,9 @@
 """Named Bonus settings, each chosen by the study in `bench/rl` (README, "Presets").
 
-A preset is a plain dict of `litee.Bonus` settings (all but `dim`), so it goes
-anywhere a Bonus config goes: the constructor, either backend, the wrappers'
-`**config`, the Stable-Baselines3 VecEnv. Keyword overrides replace single
-settings.
+A preset is a plain dict of `litee.Bonus` settings (all but `dim` and
+`seed`), so it goes anywhere a Bonus config goes: the constructor, either
+backend, the wrappers' `**config`, the Stable-Baselines3 VecEnv. Keyword
+overrides replace single settings.
 
     bonus = litee.Bonus(dim=64, **litee.presets.sparse())
     envs = VectorLiteeBonus(envs, embed_fn, **litee.presets.dense(alpha=0.05))
@@ -23,7 +23,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # the goal, and in run scope their size shrinks as the covariance fills.
     "sparse": {"ridge": 1.0, "alpha": 0.005, "mode": "ts", "scope": "run", "form": "sqrt", "normalize": "none"},
     # Dense rewards (MuJoCo, PPO or SAC): a small optimistic bonus that shrinks
-    # as the covariance fills, too small to pull the agent off the env reward.
+    # as the covariance fills. The paper's alpha of 0.1 did worse with SAC.
     "dense": {"ridge": 1.0, "alpha": 0.02, "mode": "ucb", "scope": "run", "form": "sqrt", "normalize": "none"},
 }
 
