@@ -41,6 +41,12 @@ ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results"
 EXAMPLES = ROOT / "examples"
 
+# No bonus, UCB at the paper's alpha, and the dense preset.
+MUJOCO_VARIANTS = {
+    "off": ["--litee", "off"],
+    "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
+    "dense": ["--litee-preset", "dense"],
+}
 EPISODE_STD = ["--litee", "ucb", "--litee-scope", "episode", "--litee-normalize", "std"]
 
 TASKS = {
@@ -48,11 +54,7 @@ TASKS = {
         "script": "ppo_continuous.py",
         "args": ["--env-id", "Swimmer-v5"],
         "budget": 200_000,
-        "variants": {
-            "off": ["--litee", "off"],
-            "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
-            "dense": ["--litee-preset", "dense"],
-        },
+        "variants": MUJOCO_VARIANTS,
     },
     "doorkey8-ppo": {
         "script": "ppo_sparse.py",
@@ -76,11 +78,7 @@ TASKS = {
         "script": "sac_continuous.py",
         "args": ["--env-id", "Swimmer-v5"],
         "budget": 30_000,
-        "variants": {
-            "off": ["--litee", "off"],
-            "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
-            "dense": ["--litee-preset", "dense"],
-        },
+        "variants": MUJOCO_VARIANTS,
     },
     # The report: plain PPO solves DoorKey-6x6 at 400k frames, and a
     # run-scope UCB bonus at alpha 0.05 stopped two of three seeds solving.
