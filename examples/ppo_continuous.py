@@ -1,13 +1,15 @@
 """PPO for continuous control with the Litee exploration bonus.
 
-CleanRL's ppo_continuous_action.py, readable top to bottom, with two changes:
-the vector env is wrapped in `litee.wrappers.VectorLiteeBonus`, which embeds
-each transition's next observation with the critic's penultimate layer and
-adds alpha * bonus to the reward PPO learns from; and the next step's value
-reuses that embedding, so the critic body runs once per step, as without
-Litee. Episodic returns are the env's own (recorded before any reward
-shaping). The curve goes to a CSV and to TensorBoard (`tensorboard --logdir
-runs`).
+CleanRL's ppo_continuous_action.py, readable top to bottom, with one change:
+the reward PPO learns from is r + alpha * bonus, where the bonus is Litee's on
+the critic's penultimate layer phi(s') of each transition's next observation.
+That embedding is the one the critic computes anyway for the next step's
+value, so the critic body still runs once per step; and since PPO learns only
+once the rollout is complete, the whole rollout's bonuses come from one
+`bonus.observe_rollout` call, with the same results as a
+`litee.wrappers.VectorLiteeBonus` stepping through it. Episodic returns are
+the env's own (recorded before any reward shaping). The curve goes to a CSV
+and to TensorBoard (`tensorboard --logdir runs`).
 
     python examples/ppo_continuous.py --litee ucb --total-timesteps 200000
 """
@@ -32,7 +34,6 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import litee
-from litee.wrappers import VectorLiteeBonus
 
 
 def parse_args(argv=None):
@@ -141,10 +142,6 @@ def main(argv=None):
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
 
     bonus = None
-    # The wrapper embeds every next observation, which is the observation the
-    # agent acts on at the next step: its value reuses that embedding instead
-    # of running the critic body twice (until the next update changes it).
-    next_phi = None
     if args.litee != "off":
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
@@ -155,18 +152,11 @@ def main(argv=None):
             run=run_name,
         )
 
-        @torch.no_grad()
-        def embed(next_obs):
-            nonlocal next_phi
-            next_phi = agent.critic_embedding(torch.as_tensor(next_obs, dtype=torch.float32, device=device))
-            return next_phi
-
-        envs = VectorLiteeBonus(envs, embed, bonus)
-
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
     actions = torch.zeros((args.num_steps, args.num_envs, act_dim))
     logprobs = torch.zeros((args.num_steps, args.num_envs))
-    rewards = torch.zeros((args.num_steps, args.num_envs))
+    env_rewards = np.zeros((args.num_steps, args.num_envs))  # float64, as the env returns them
+    next_phis = torch.zeros((args.num_steps, args.num_envs, 64))  # phi(s') of each transition, for the bonus
     dones = torch.zeros((args.num_steps, args.num_envs))
     values = torch.zeros((args.num_steps, args.num_envs))
 
@@ -186,30 +176,45 @@ def main(argv=None):
     for iteration in range(1, args.num_iterations + 1):
         frac = 1.0 - (iteration - 1.0) / args.num_iterations
         optimizer.param_groups[0]["lr"] = frac * args.learning_rate
-        iteration_returns, bonus_sum = [], 0.0
+        iteration_returns = []
 
         for step in range(args.num_steps):
             global_step += args.num_envs
             obs[step] = next_obs
             dones[step] = next_done
             with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs, phi=next_phi)
+                phi = agent.critic_embedding(next_obs)
+                action, logprob, _, value = agent.get_action_and_value(next_obs, phi=phi)
                 values[step] = value.flatten()
+            if step > 0:
+                next_phis[step - 1] = phi  # the last transition's next state is this step's state
             actions[step] = action
             logprobs[step] = logprob
 
             next_obs, reward, terminations, truncations, infos = envs.step(action.numpy())
-            rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+            env_rewards[step] = reward
             next_done = torch.as_tensor(np.logical_or(terminations, truncations), dtype=torch.float32)
             next_obs = torch.as_tensor(next_obs, dtype=torch.float32)
-            bonus_sum += float(np.sum(infos.get("litee_bonus", 0.0)))
             for i in np.flatnonzero(infos.get("_episode", [])):
                 iteration_returns.append(float(infos["episode"]["r"][i]))
         recent_returns.extend(iteration_returns)
+        with torch.no_grad():
+            phi = agent.critic_embedding(next_obs)
+            next_value = agent.get_value(next_obs, phi).reshape(1, -1)
+        next_phis[-1] = phi
+
+        # The Litee bonus of the whole rollout, in one call. With NEXT_STEP
+        # autoreset (gymnasium's default) the step after an episode's end only
+        # resets its sub-env: that row is no transition, so it is not observed.
+        bonus_deltas = np.zeros_like(env_rewards)
+        if bonus is not None:
+            episode_ends = torch.cat([dones[1:], next_done[None]]).numpy() == 1
+            observed = dones.numpy() == 0
+            bonus_deltas = bonus.observe_rollout(next_phis.numpy(), observed, episode_ends).reward
+        rewards = torch.as_tensor(env_rewards + bonus_deltas, dtype=torch.float32)
 
         # Generalized advantage estimation (on the shaped reward).
         with torch.no_grad():
-            next_value = agent.get_value(next_obs, next_phi).reshape(1, -1)
             advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
@@ -254,10 +259,9 @@ def main(argv=None):
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                 optimizer.step()
-        next_phi = None  # computed by the critic before this update
 
         sps = global_step / (time.time() - start_time)
-        mean_bonus = bonus_sum / args.batch_size
+        mean_bonus = float(bonus_deltas.mean())
         mean_return = float(np.mean(iteration_returns)) if iteration_returns else ""
         curve.writerow([iteration, global_step, mean_return, len(iteration_returns), mean_bonus, round(sps)])
         csv_file.flush()
@@ -285,7 +289,8 @@ def main(argv=None):
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
         print(f"  litee settings:  {args.litee_preset} preset, as used: {args.litee_config}")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
-    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns)}
+    last_rollout = {"obs": obs, "dones": dones, "next_phis": next_phis}
+    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns), "last_rollout": last_rollout}
 
 
 if __name__ == "__main__":

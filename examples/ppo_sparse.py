@@ -1,10 +1,14 @@
 """PPO with Litee or Litee+ on a sparse-reward MiniGrid task.
 
 CleanRL's ppo.py for discrete actions, readable top to bottom, on MiniGrid
-(reward only on reaching the goal). The vector env is wrapped in
-`litee.wrappers.VectorLiteeBonus`, which embeds each transition's next
-observation with the critic's penultimate layer and adds alpha * bonus to the
-reward PPO learns from. With `--litee-plus`, a Litee+ inverse-dynamics head
+(reward only on reaching the goal). PPO learns from r + alpha * bonus, where
+the bonus is Litee's on the critic's penultimate layer phi(s') of each
+transition's next observation: the embedding the critic computes anyway for
+the next step's value (only a terminal observation, which the agent never
+acts on, costs an extra forward). The whole rollout's bonuses come from one
+`bonus.observe_rollout` call once the rollout is complete, with the same
+results as a `litee.wrappers.VectorLiteeBonus` stepping through it. With
+`--litee-plus`, a Litee+ inverse-dynamics head
 (`litee.torch.InverseDynamicsHead`) is trained beside the agent on
 (phi(s_t), phi(s_t+1)) -> a_t, and the bonus is computed on its projection
 W_u phi(s_t+1). Episodic returns are the env's own. The curve goes to a CSV
@@ -36,7 +40,6 @@ from tqdm import tqdm
 
 import litee
 from litee.torch import InverseDynamicsHead
-from litee.wrappers import VectorLiteeBonus
 
 
 def parse_args(argv=None):
@@ -151,12 +154,6 @@ def main(argv=None):
     optimizer = optim.Adam(trained, lr=args.learning_rate, eps=1e-5)
 
     bonus = None
-    # The wrapper embeds every next observation, which is the observation the
-    # agent acts on at the next step: its value reuses that embedding instead
-    # of running the critic body twice (until the next update changes it). A
-    # step where an episode ends is the exception: the wrapper embedded the
-    # terminal observation, the agent acts on the reset one.
-    next_phi = None
     if args.litee != "off":
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
@@ -167,19 +164,12 @@ def main(argv=None):
             run=run_name,
         )
 
-        @torch.no_grad()
-        def embed(next_obs):
-            nonlocal next_phi
-            next_phi = agent.critic_embedding(to_tensor(next_obs))
-            return next_phi
-
-        envs = VectorLiteeBonus(envs, embed, bonus, head=head if args.litee_plus else None)
-
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
     true_next_obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))  # for the inverse-dynamics loss
     actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long)
     logprobs = torch.zeros((args.num_steps, args.num_envs))
-    rewards = torch.zeros((args.num_steps, args.num_envs))
+    env_rewards = np.zeros((args.num_steps, args.num_envs))  # float64, as the env returns them
+    next_phis = torch.zeros((args.num_steps, args.num_envs, 64))  # phi(s') of each transition, for the bonus
     dones = torch.zeros((args.num_steps, args.num_envs))
     values = torch.zeros((args.num_steps, args.num_envs))
 
@@ -200,15 +190,18 @@ def main(argv=None):
     for iteration in range(1, args.num_iterations + 1):
         frac = 1.0 - (iteration - 1.0) / args.num_iterations
         optimizer.param_groups[0]["lr"] = frac * args.learning_rate
-        iteration_returns, bonus_sum, idm_losses = [], 0.0, []
+        iteration_returns, idm_losses = [], []
 
         for step in range(args.num_steps):
             global_step += args.num_envs
             obs[step] = next_obs
             dones[step] = next_done
             with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs, phi=next_phi)
+                phi = agent.critic_embedding(next_obs)
+                action, logprob, _, value = agent.get_action_and_value(next_obs, phi=phi)
                 values[step] = value.flatten()
+            if step > 0 and not dones[step].any():
+                next_phis[step - 1] = phi  # the last transition's next state is this step's state
             actions[step] = action
             logprobs[step] = logprob
 
@@ -216,21 +209,34 @@ def main(argv=None):
             done = np.logical_or(terminations, truncations)
             real_next = np.array(raw_next, copy=True)
             if done.any():
-                next_phi = None
                 real_next[done] = np.stack(infos["final_obs"][done])
                 final = infos["final_info"]
                 for i in np.flatnonzero(final.get("_episode", [])):
                     iteration_returns.append(float(final["episode"]["r"][i]))
             true_next_obs[step] = to_tensor(real_next)
-            rewards[step] = torch.as_tensor(reward, dtype=torch.float32)
+            if done.any() and bonus is not None:
+                with torch.no_grad():  # terminal observations: the agent never acts on them
+                    next_phis[step] = agent.critic_embedding(true_next_obs[step])
+            env_rewards[step] = reward
             next_done = torch.as_tensor(done, dtype=torch.float32)
             next_obs = to_tensor(raw_next)
-            bonus_sum += float(np.sum(infos.get("litee_bonus", 0.0)))
         recent_returns.extend(iteration_returns)
+        with torch.no_grad():
+            phi = agent.critic_embedding(next_obs)
+            next_value = agent.get_value(next_obs, phi).reshape(1, -1)
+        if not next_done.any():
+            next_phis[-1] = phi
+
+        # The Litee (or Litee+: W_u phi) bonus of the whole rollout, in one call.
+        bonus_deltas = np.zeros_like(env_rewards)
+        if bonus is not None:
+            embeddings = head.bonus_embedding(next_phis) if args.litee_plus else next_phis.numpy()
+            episode_ends = torch.cat([dones[1:], next_done[None]]).numpy() == 1
+            bonus_deltas = bonus.observe_rollout(embeddings, episode_ends=episode_ends).reward
+        rewards = torch.as_tensor(env_rewards + bonus_deltas, dtype=torch.float32)
 
         # Generalized advantage estimation (on the shaped reward).
         with torch.no_grad():
-            next_value = agent.get_value(next_obs, next_phi).reshape(1, -1)
             advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
@@ -283,10 +289,9 @@ def main(argv=None):
                 loss.backward()
                 nn.utils.clip_grad_norm_(trained, args.max_grad_norm)
                 optimizer.step()
-        next_phi = None  # computed by the critic before this update
 
         sps = global_step / (time.time() - start_time)
-        mean_bonus = bonus_sum / args.batch_size
+        mean_bonus = float(bonus_deltas.mean())
         mean_idm = float(np.mean(idm_losses)) if idm_losses else ""
         mean_return = float(np.mean(iteration_returns)) if iteration_returns else ""
         curve.writerow([iteration, global_step, mean_return, len(iteration_returns), mean_bonus, mean_idm, round(sps)])
@@ -320,7 +325,8 @@ def main(argv=None):
         share = head.num_parameters() / agent_parameters
         print(f"  litee+ head:     {head.num_parameters()} parameters ({share:.1%} of the agent's {agent_parameters})")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
-    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns)}
+    last_rollout = {"true_next_obs": true_next_obs, "next_phis": next_phis}
+    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns), "last_rollout": last_rollout}
 
 
 if __name__ == "__main__":

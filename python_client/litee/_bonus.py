@@ -7,6 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from litee import _engine
+from litee._rollout import observe_rollout
 
 
 class Bonuses(NamedTuple):
@@ -144,6 +145,35 @@ class Bonus:
         "episode" scope.
         """
         return Bonuses(*self._engine.observe(_as_rows(embeddings), _as_ids(env_ids)))
+
+    def observe_rollout(
+        self, embeddings: Any, observed: Any = None, episode_ends: Any = None, env_ids: Any = None
+    ) -> Bonuses:
+        """Bonuses for a whole rollout of a vector env, as if it were observed step by step.
+
+        For on-policy agents, which learn only once the rollout is complete:
+        one engine call (one request, with a server) per rollout instead of
+        one per step, with results bit-identical to a `VectorLiteeBonus`
+        stepping through the same transitions.
+
+        Args:
+            embeddings: (steps, envs, d); row [t, n] embeds the next
+                observation of sub-env n's transition at step t.
+            observed: (steps, envs) bools, default all True; False marks rows
+                that are no transition (the reset step of NEXT_STEP
+                autoreset): not observed, zero bonus.
+            episode_ends: (steps, envs) bools, default all False; True where
+                the transition ends an episode. In "episode" scope that
+                sub-env's matrix is reset after step t.
+            env_ids: (envs,) ids of the sub-envs; default 0 .. envs-1.
+
+        Returns `Bonuses` of shape (steps, envs), zero where not observed.
+        In "episode" scope the rollout takes one call per stretch between
+        episode ends; with normalize="std" one call per step, because the
+        running std is merged once per call. Invalid input raises
+        `litee.LiteeError` and changes nothing.
+        """
+        return Bonuses(*observe_rollout(self, embeddings, observed, episode_ends, env_ids))
 
     def query(self, embeddings: Any, env_ids: Any = None) -> Bonuses:
         """Bonuses against the current state, each row on its own; changes nothing."""

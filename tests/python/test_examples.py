@@ -45,18 +45,16 @@ def test_ppo_continuous_trains_and_writes_its_curve(tmp_path, mode):
 
 REUSE_RUNS = {
     "ppo_continuous": ["--total-timesteps", "6144", "--num-steps", "1024", "--num-minibatches", "8"],
-    # DoorKey-5x5 episodes end within 250 steps: every rollout has steps where
-    # the wrapper embedded a terminal observation that the agent does not act on.
+    # DoorKey-5x5 episodes end within 250 steps: every rollout has terminal
+    # observations, which the agent never acts on.
     "ppo_sparse": ["--total-timesteps", "6144", "--num-envs", "4", "--num-steps", "256"],
 }
 
 
 @pytest.mark.parametrize("name", sorted(REUSE_RUNS))
-def test_ppo_examples_reuse_the_bonus_embedding_for_values_exactly(tmp_path, name):
-    # With alpha = 0 the rewards are the env's, so the only difference from an
-    # --litee off run is that the values come from the wrapper's embeddings:
-    # a stale or misplaced embedding would change the advantages, and so the
-    # trained weights.
+def test_ppo_examples_with_a_zero_bonus_train_exactly_as_without(tmp_path, name):
+    # With alpha = 0 the rewards are the env's: the bonus's bookkeeping must
+    # not change the values, the random streams or anything else PPO learns from.
     example = load_example(name)
     args = [*REUSE_RUNS[name], "--update-epochs", "2", "--no-progress"]
     off = example.main([*args, "--litee", "off", "--output", str(tmp_path / "off")])
@@ -65,6 +63,27 @@ def test_ppo_examples_reuse_the_bonus_embedding_for_values_exactly(tmp_path, nam
     weights = zip(off["agent"].state_dict().items(), zero["agent"].state_dict().items())
     for (key, expected), (_, actual) in weights:
         assert torch.equal(actual, expected), key
+
+
+@pytest.mark.parametrize("name", sorted(REUSE_RUNS))
+def test_ppo_examples_give_the_bonus_each_transitions_next_state(tmp_path, name):
+    # The bonus embeddings are the critic's forward of the next step, shifted
+    # back by one, except at terminal observations; with no update (0 epochs)
+    # the critic never changes, so each must equal a fresh embedding of the
+    # transition's true next observation. Rows are observed once per transition.
+    example = load_example(name)
+    args = [*REUSE_RUNS[name], "--update-epochs", "0", "--no-progress", "--litee", "ucb"]
+    run = example.main([*args, "--output", str(tmp_path)])
+    rollout = run["last_rollout"]
+    with torch.no_grad():
+        if name == "ppo_sparse":
+            expected, phis = run["agent"].critic_embedding(rollout["true_next_obs"]), rollout["next_phis"]
+            transitions = 6144
+        else:  # NEXT_STEP autoreset: the next step's observation, terminal ones included
+            expected, phis = run["agent"].critic_embedding(rollout["obs"][1:]), rollout["next_phis"][:-1]
+            transitions = 6144 - 6144 // 1000  # Swimmer's 1000-step episodes: each reset step is no transition
+    torch.testing.assert_close(phis, expected, rtol=0, atol=1e-6)
+    assert run["bonus"].stats()["rows"] == transitions
 
 
 def load_example(name):
