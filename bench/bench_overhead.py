@@ -1,11 +1,12 @@
 """What Litee costs the PPO examples in steps/s: the same run with and without the bonus.
 
-Each example runs `--repeats` times with `--litee off` and with its default
-preset, alternating, one run at a time (so both variants see the same machine
-load), at a budget long enough to include several PPO updates. A run's
-steps/s is the last figure of its curve (steps over wall time, updates
-included). The cost is the paired ratio litee / off - 1 of each repeat, mean
-and 95% CI (Student t).
+Each example runs `--repeats` pairs: one run with `--litee off` and one with
+its default preset, side by side (one per core, started together, so both see
+the same machine load; the study runner trains the same way), at a budget
+long enough to include several PPO updates. A run's steps/s is the last
+figure of its curve (steps over wall time, updates included). The cost is the
+paired ratio litee / off - 1 of each pair, mean and 95% CI (Student t).
+`--one-at-a-time` runs the two one after the other instead.
 
     python bench/bench_overhead.py              # both PPO examples, 6 repeats
     python bench/bench_overhead.py --repeats 3 --examples ppo_sparse
@@ -33,25 +34,43 @@ RUNS = {
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
-def steps_per_second(example: str, litee: list[str], folder: Path) -> float:
+def start(example: str, litee: list[str], folder: Path) -> subprocess.Popen:
     command = [sys.executable, str(ROOT / "examples" / f"{example}.py"), *RUNS[example], *litee]
-    subprocess.run([*command, "--output", str(folder), "--no-progress"], check=True, capture_output=True)
+    return subprocess.Popen([*command, "--output", str(folder), "--no-progress"], stdout=subprocess.DEVNULL)
+
+
+def steps_per_second(run: subprocess.Popen, folder: Path) -> float:
+    if run.wait() != 0:
+        raise RuntimeError(f"{' '.join(run.args)} failed with exit status {run.returncode}")
     with open(folder / "curve.csv") as f:
         return float(list(csv.DictReader(f))[-1]["sps"])
+
+
+def measure_pair(example: str, folder: Path, together: bool) -> tuple[float, float]:
+    """Steps/s of one `--litee off` run and one default-preset run."""
+    off_folder, on_folder = folder / "off", folder / "on"
+    off_run = start(example, ["--litee", "off"], off_folder)
+    if not together:
+        steps_per_second(off_run, off_folder)
+    on_run = start(example, [], on_folder)
+    return steps_per_second(off_run, off_folder), steps_per_second(on_run, on_folder)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=6)
     parser.add_argument("--examples", nargs="+", choices=sorted(RUNS), default=sorted(RUNS))
+    parser.add_argument("--one-at-a-time", action="store_true", help="run each pair's two runs one after the other")
     args = parser.parse_args()
+    print("pairs run " + ("one run at a time" if args.one_at_a_time else "side by side, one run per core"))
     print(f"{'example':<16} {'off steps/s':>12} {'litee steps/s':>14} {'cost ± 95% CI':>16}")
     with tempfile.TemporaryDirectory() as scratch:
         for example in args.examples:
             off, on = [], []
             for repeat in range(args.repeats):
-                off.append(steps_per_second(example, ["--litee", "off"], Path(scratch) / f"{example}-off-{repeat}"))
-                on.append(steps_per_second(example, [], Path(scratch) / f"{example}-on-{repeat}"))
+                off_sps, on_sps = measure_pair(example, Path(scratch) / f"{example}-{repeat}", not args.one_at_a_time)
+                off.append(off_sps)
+                on.append(on_sps)
             cost = np.array(on) / np.array(off) - 1
             pairs = ", ".join(f"{a:,.0f}/{b:,.0f}" for a, b in zip(on, off))
             print(f"  {example} repeats, litee/off steps/s: {pairs}", flush=True)
