@@ -7,6 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from litee import _engine
+from litee._arrays import as_ids, as_rows
 from litee._rollout import observe_rollout
 
 
@@ -19,28 +20,6 @@ class Bonuses(NamedTuple):
     """The raw bonus beta (sqrt(b), b, or a Thompson draw of either)."""
     reward: np.ndarray
     """alpha * normalised beta: what is added to the env reward."""
-
-
-def _as_rows(embeddings: Any) -> np.ndarray:
-    array = np.asarray(embeddings)
-    if array.dtype not in (np.float32, np.float64):
-        array = array.astype(np.float64)
-    return array
-
-
-def _as_ids(env_ids: Any) -> np.ndarray | None:
-    if env_ids is None:
-        return None
-    if isinstance(env_ids, np.ndarray) and env_ids.dtype == np.uint64 and env_ids.ndim == 1:
-        return np.ascontiguousarray(env_ids)  # unsigned and 1-D: nothing left to check here
-    ids = np.asarray(env_ids)
-    if ids.ndim == 0:
-        ids = ids.reshape(1)
-    if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
-        raise _engine.LiteeError(f"env ids: must be a 1-D array of integers, got {ids.dtype} of shape {ids.shape}")
-    if ids.size and ids.min() < 0:
-        raise _engine.LiteeError(f"env ids: must be >= 0, got {int(ids.min())}")
-    return np.ascontiguousarray(ids, dtype=np.uint64)
 
 
 class ServerUnavailable(ConnectionError):
@@ -144,7 +123,7 @@ class Bonus:
         updates of the rows before it. `env_ids` (one per row) are required in
         "episode" scope.
         """
-        return Bonuses(*self._engine.observe(_as_rows(embeddings), _as_ids(env_ids)))
+        return Bonuses(*self._engine.observe(as_rows(embeddings), as_ids(env_ids)))
 
     def observe_rollout(
         self, embeddings: Any, observed: Any = None, episode_ends: Any = None, env_ids: Any = None
@@ -177,11 +156,11 @@ class Bonus:
 
     def query(self, embeddings: Any, env_ids: Any = None) -> Bonuses:
         """Bonuses against the current state, each row on its own; changes nothing."""
-        return Bonuses(*self._engine.query(_as_rows(embeddings), _as_ids(env_ids)))
+        return Bonuses(*self._engine.query(as_rows(embeddings), as_ids(env_ids)))
 
     def end_episodes(self, env_ids: Any) -> None:
         """Marks episode ends: in "episode" scope those envs start from lambda*I again."""
-        self._engine.end_episodes(_as_ids(env_ids))
+        self._engine.end_episodes(as_ids(env_ids))
 
     def stats(self) -> dict[str, float]:
         """Rows seen, live matrices, running bonus std and the last batch's mean/max."""

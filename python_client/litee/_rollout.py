@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from litee._arrays import as_ids, as_rows
 from litee._engine import LiteeError
 
 if TYPE_CHECKING:
@@ -54,18 +55,15 @@ def observe_rollout(
     bonus: Bonus, embeddings: Any, observed: Any = None, episode_ends: Any = None, env_ids: Any = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The work of `Bonus.observe_rollout`: variance, bonus and reward, each (steps, envs)."""
-    rows = np.asarray(embeddings)
+    rows = as_rows(embeddings)
     if rows.ndim != 3:
         raise LiteeError(f"embeddings: must be a (steps, envs, dim) array, got shape {rows.shape}")
     steps, envs, dim = rows.shape
     observed = _mask("observed", observed, (steps, envs), True)
     ends = _mask("episode_ends", episode_ends, (steps, envs), False)
-    ids = np.arange(envs, dtype=np.uint64) if env_ids is None else np.asarray(env_ids)
+    ids = np.arange(envs, dtype=np.uint64) if env_ids is None else as_ids(env_ids)
     if ids.shape != (envs,):
         raise LiteeError(f"env ids: need one per sub-env ({envs}), got shape {ids.shape}")
-    if not np.issubdtype(ids.dtype, np.integer) or (ids.size and ids.min() < 0):
-        raise LiteeError(f"env ids: must be integers >= 0, got {ids}")
-    ids = ids.astype(np.uint64, copy=False)
 
     config = bonus.config
     segments = _segments(config, observed, ends)

@@ -1,0 +1,33 @@
+"""Input arrays in the form the engine takes, checked where numpy must check them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from litee import _engine
+
+
+def as_rows(embeddings: Any) -> np.ndarray:
+    """Embeddings as a numpy array the engine takes: float32 or float64."""
+    array = np.asarray(embeddings)
+    if array.dtype not in (np.float32, np.float64):
+        array = array.astype(np.float64)
+    return array
+
+
+def as_ids(env_ids: Any) -> np.ndarray | None:
+    """Env ids as a contiguous 1-D uint64 array (None stays None); refuses negative or non-integer ids."""
+    if env_ids is None:
+        return None
+    if isinstance(env_ids, np.ndarray) and env_ids.dtype == np.uint64 and env_ids.ndim == 1:
+        return np.ascontiguousarray(env_ids)  # unsigned and 1-D: nothing left to check here
+    ids = np.asarray(env_ids)
+    if ids.ndim == 0:
+        ids = ids.reshape(1)
+    if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+        raise _engine.LiteeError(f"env ids: must be a 1-D array of integers, got {ids.dtype} of shape {ids.shape}")
+    if ids.size and ids.min() < 0:
+        raise _engine.LiteeError(f"env ids: must be >= 0, got {int(ids.min())}")
+    return np.ascontiguousarray(ids, dtype=np.uint64)
