@@ -1,11 +1,16 @@
 """What Litee costs the PPO examples in steps/s: the same run with and without the bonus.
 
+The examples: `ppo_continuous` and `ppo_sparse` (the bonus from one
+`observe_rollout` call per rollout), and `sb3_litee --algo ppo` (SB3's PPO
+through `LiteeVecEnv`, one extra critic forward and one engine call per step).
+
 Each example runs `--repeats` pairs: one run with `--litee off` and one with
 its default preset, side by side (one per core, started together, so both see
 the same machine load; the study runner trains the same way), at a budget
-long enough to include several PPO updates. A run's steps/s is the last
-figure of its curve (steps over wall time, updates included). The cost is the
-paired ratio litee / off - 1 of each pair, mean and 95% CI (Student t).
+long enough to include several PPO updates. A run's steps/s is the one its
+summary prints (steps over wall time from the first step, updates included).
+The cost is the paired ratio litee / off - 1 of each pair, mean and 95% CI
+(Student t).
 `--one-at-a-time` runs the two one after the other instead.
 
     python bench/bench_overhead.py              # both PPO examples, 6 repeats
@@ -15,8 +20,8 @@ paired ratio litee / off - 1 of each pair, mean and 95% CI (Student t).
 from __future__ import annotations
 
 import argparse
-import csv
 import math
+import re
 import subprocess
 import sys
 import tempfile
@@ -26,24 +31,31 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-RUNS = {
-    "ppo_continuous": ["--env-id", "Swimmer-v5", "--total-timesteps", "30720"],
-    "ppo_sparse": ["--env-id", "MiniGrid-DoorKey-8x8-v0", "--total-timesteps", "81920"],
+RUNS = {  # example name: script, then its arguments
+    "ppo_continuous": ["ppo_continuous", "--env-id", "Swimmer-v5", "--total-timesteps", "30720", "--no-progress"],
+    "ppo_sparse": ["ppo_sparse", "--env-id", "MiniGrid-DoorKey-8x8-v0", "--total-timesteps", "81920", "--no-progress"],
+    "sb3_ppo": ["sb3_litee", "--algo", "ppo", "--env-id", "Swimmer-v5", "--total-timesteps", "32768"],
 }
 
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
 def start(example: str, litee: list[str], folder: Path) -> subprocess.Popen:
-    command = [sys.executable, str(ROOT / "examples" / f"{example}.py"), *RUNS[example], *litee]
-    return subprocess.Popen([*command, "--output", str(folder), "--no-progress"], stdout=subprocess.DEVNULL)
+    """Starts one run in `folder` (its working directory, so its outputs land there too)."""
+    script, *args = RUNS[example]
+    folder.mkdir(parents=True)
+    with open(folder / "log.txt", "w") as log:
+        command = [sys.executable, str(ROOT / "examples" / f"{script}.py"), *args, *litee]
+        return subprocess.Popen(command, cwd=folder, stdout=log, stderr=subprocess.STDOUT)
 
 
 def steps_per_second(run: subprocess.Popen, folder: Path) -> float:
-    if run.wait() != 0:
-        raise RuntimeError(f"{' '.join(run.args)} failed with exit status {run.returncode}")
-    with open(folder / "curve.csv") as f:
-        return float(list(csv.DictReader(f))[-1]["sps"])
+    code = run.wait()
+    log = (folder / "log.txt").read_text()
+    found = re.search(r"\((\d+) steps/s\)", log)
+    if code != 0 or found is None:
+        raise RuntimeError(f"{' '.join(run.args)} failed (exit status {code}):\n{log[-2000:]}")
+    return float(found.group(1))
 
 
 def measure_pair(example: str, folder: Path, together: bool) -> tuple[float, float]:

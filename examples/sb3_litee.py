@@ -1,10 +1,11 @@
 """Litee around a Stable-Baselines3 agent: PPO or SAC, unchanged but for one line.
 
-The agent is built as usual; `LiteeVecEnv` wraps its VecEnv and
-`critic_embedding(model)` reads the critic's penultimate layer: PPO's value
-net (64 units), SAC's first Q-network on (s', mu(s')) (256 units). SB3's
-Monitor sits inside the wrapper, so the episode returns it logs are the
-env's own.
+The agent is built as usual, and `critic_embedding(model)` reads the critic's
+penultimate layer: PPO's value net (64 units), SAC's first Q-network on
+(s', mu(s')) (256 units). PPO gets the bonus from the `LiteeRolloutBonus`
+callback, once per rollout; SAC stores each transition as it happens, so its
+VecEnv is wrapped in `LiteeVecEnv`. SB3's Monitor sits inside, so the episode
+returns it logs are the env's own.
 
     python examples/sb3_litee.py --algo ppo --env-id Swimmer-v5 --total-timesteps 100000
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 
 import numpy as np
 import torch
@@ -20,7 +22,7 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.env_util import make_vec_env
 
 import litee
-from litee.sb3 import LiteeVecEnv, critic_embedding
+from litee.sb3 import LiteeRolloutBonus, LiteeVecEnv, critic_embedding
 
 
 def main(argv=None):
@@ -37,21 +39,27 @@ def main(argv=None):
     venv = make_vec_env(args.env_id, n_envs=1 if args.algo == "sac" else 4, seed=args.seed)
     algo = PPO if args.algo == "ppo" else SAC
     model = algo("MlpPolicy", venv, seed=args.seed, device="cpu")
+    callback = None
     if config is not None:
         run = None if args.litee_backend == "embedded" else f"sb3-{args.algo}-{os.getpid()}"
-        embed = critic_embedding(model)
-        model.set_env(
-            LiteeVecEnv(model.get_env(), embed, **config, seed=args.seed, backend=args.litee_backend, run=run)
-        )
-    model.learn(total_timesteps=args.total_timesteps)
+        settings = dict(**config, seed=args.seed, backend=args.litee_backend, run=run)
+        if args.algo == "ppo":
+            callback = LiteeRolloutBonus(critic_embedding(model), **settings)
+        else:
+            model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), **settings))
+    start_time = time.time()
+    model.learn(total_timesteps=args.total_timesteps, callback=callback)
+    elapsed = time.time() - start_time
 
     returns = [info["r"] for info in model.ep_info_buffer]
     final = f"{np.mean(returns):.2f}" if returns else "n/a (no episode finished)"
     variant = config["mode"] if config else "off"
     print(f"\n{args.env_id}, SB3 {args.algo.upper()}, litee={variant}, seed {args.seed}")
+    steps = model.num_timesteps
+    print(f"  steps:           {steps} in {elapsed:.0f}s ({steps / elapsed:.0f} steps/s)")
     print(f"  episodic return: {final} (mean of the last {len(returns)} episodes, extrinsic)")
     if config is not None:
-        stats = model.get_env().bonus.stats()
+        stats = (callback or model.get_env()).bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
 
 

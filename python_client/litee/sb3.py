@@ -1,8 +1,15 @@
-"""Litee for Stable-Baselines3: a VecEnv wrapper and the critic's embedding.
+"""Litee for Stable-Baselines3: a rollout callback, a VecEnv wrapper and the critic's embedding.
 
     model = PPO("MlpPolicy", venv)
+    model.learn(100_000, callback=LiteeRolloutBonus(critic_embedding(model), **litee.presets.dense()))
+
+    model = SAC("MlpPolicy", venv)
     model.set_env(LiteeVecEnv(model.get_env(), critic_embedding(model), **litee.presets.dense()))
     model.learn(100_000)
+
+On-policy agents (PPO, A2C) take the cheaper `LiteeRolloutBonus`, which adds
+the whole rollout's bonuses once it is complete; off-policy agents, which
+store each transition as it happens, take `LiteeVecEnv`.
 
 SB3 resets a finished sub-env inside `step`, so the observation it returns
 for that env is the next episode's first; the wrapper embeds the transition's
@@ -18,6 +25,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
@@ -85,6 +93,71 @@ class LiteeVecEnv(VecEnvWrapper):
         if finished.size:
             bonus.end_episodes(finished)
         return obs, (rewards + out.reward).astype(rewards.dtype), dones, infos
+
+
+class LiteeRolloutBonus(BaseCallback):
+    """Adds the Litee bonus to an on-policy SB3 agent's rollout once it is complete.
+
+    For PPO and A2C, instead of `LiteeVecEnv`: at the end of each rollout the
+    transitions' next observations (terminal ones where an episode ended) are
+    embedded in one batched forward, the bonuses come from one
+    `Bonus.observe_rollout` call, they are added to the rollout buffer's
+    rewards, and the advantages and returns are computed again. Pass it to
+    `model.learn(callback=...)`. The bonuses equal `LiteeVecEnv`'s up to the
+    float rounding of a batched forward.
+
+    Args:
+        embed_fn: maps a batch of observations to embeddings, shape (n, d),
+            for example `critic_embedding(model)`.
+        bonus: the `litee.Bonus` to use; None to make one on the first rollout.
+        head: a Litee+ `litee.torch.InverseDynamicsHead`; the bonus is then
+            computed on its projection of each embedding.
+        **config: settings of the Bonus made when `bonus` is None.
+
+    Sub-env i has env id i. Each rollout logs its mean bonus as
+    "rollout/litee_bonus". Observation spaces must be arrays (not dicts).
+    """
+
+    def __init__(self, embed_fn: Callable[[Any], Any], bonus: Bonus | None = None, *, head: Any = None, **config: Any):
+        super().__init__()
+        self.embed_fn = embed_fn
+        self.head = head
+        self._holder = _BonusHolder(bonus, config)
+        self._ends: list[np.ndarray] = []
+        self._terminal: list[tuple[int, int, Any]] = []
+
+    @property
+    def bonus(self) -> Bonus | None:
+        """The Bonus in use (None until the first rollout when made from a config)."""
+        return self._holder.bonus
+
+    def _on_rollout_start(self) -> None:
+        self._ends, self._terminal = [], []
+
+    def _on_step(self) -> bool:
+        dones, infos = self.locals["dones"], self.locals["infos"]
+        step = len(self._ends)
+        self._ends.append(np.array(dones, dtype=bool))
+        for i in np.flatnonzero(dones):
+            if "terminal_observation" in infos[i]:
+                self._terminal.append((step, i, infos[i]["terminal_observation"]))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.rollout_buffer
+        if isinstance(buffer.observations, dict):
+            raise TypeError("LiteeRolloutBonus needs array observations; use LiteeVecEnv for dict observation spaces")
+        steps, envs = buffer.rewards.shape
+        # Transition t's next observation is step t+1's, or the terminal one where t ended an episode.
+        next_obs = np.concatenate([buffer.observations[1:], np.asarray(self.locals["new_obs"])[None]])
+        for step, i, terminal in self._terminal:
+            next_obs[step, i] = terminal
+        embeddings = _embed(self.embed_fn, next_obs.reshape(steps * envs, *next_obs.shape[2:]), self.head)
+        bonus = self._holder.get(embeddings)
+        out = bonus.observe_rollout(embeddings.reshape(steps, envs, -1), episode_ends=np.stack(self._ends))
+        buffer.rewards += out.reward
+        buffer.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
+        self.logger.record("rollout/litee_bonus", float(out.reward.mean()))
 
 
 def _next_observations(obs: Any, dones: np.ndarray, infos: list[dict]) -> Any:

@@ -8,7 +8,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
-from litee.sb3 import LiteeVecEnv, critic_embedding
+from litee.sb3 import LiteeRolloutBonus, LiteeVecEnv, critic_embedding
 
 from oracle import Oracle
 
@@ -40,6 +40,29 @@ def test_ppo_learns_from_shaped_rewards():
     np.testing.assert_allclose(model.rollout_buffer.rewards, shaped, rtol=1e-6)
     assert np.all(np.array(steps.bonus) > 0)
     assert model.get_env().bonus.dim == 64
+
+
+@pytest.mark.parametrize("scope", ["run", "episode"])
+def test_ppo_rollout_callback_gives_the_vec_env_wrappers_bonuses(scope):
+    def cartpole_ppo():
+        venv = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+        return PPO("MlpPolicy", venv, n_steps=128, batch_size=64, n_epochs=1, seed=0, device="cpu")
+
+    wrapped = cartpole_ppo()
+    wrapped.set_env(LiteeVecEnv(wrapped.get_env(), critic_embedding(wrapped), alpha=0.5, scope=scope))
+    steps = Steps()
+    wrapped.learn(total_timesteps=256, callback=steps)  # one rollout, from the same seeded start
+    batched = cartpole_ppo()
+    callback = LiteeRolloutBonus(critic_embedding(batched), alpha=0.5, scope=scope)
+    batched.learn(total_timesteps=256, callback=callback)
+
+    assert sum(np.sum(done) for done in callback._ends) > 2, "random CartPole episodes end inside the rollout"
+    np.testing.assert_array_equal(batched.rollout_buffer.observations, wrapped.rollout_buffer.observations)
+    np.testing.assert_allclose(batched.rollout_buffer.rewards, wrapped.rollout_buffer.rewards, rtol=1e-6)
+    np.testing.assert_allclose(batched.rollout_buffer.advantages, wrapped.rollout_buffer.advantages, atol=1e-5)
+    np.testing.assert_allclose(batched.rollout_buffer.returns, wrapped.rollout_buffer.returns, atol=1e-5)
+    assert callback.bonus.stats()["rows"] == wrapped.get_env().bonus.stats()["rows"] == 256
+    assert np.all(batched.rollout_buffer.rewards > 1.0), "CartPole pays 1 a step; every step got a bonus on top"
 
 
 @pytest.mark.parametrize("algo", [SAC, TD3])
@@ -98,6 +121,30 @@ def test_under_vec_normalize_the_critic_sees_normalised_observations():
     assert np.abs(np.array(seen)).max() <= venv.clip_obs
     shaped = np.array(steps.extrinsic[-64:]) + np.array(steps.bonus[-64:])
     np.testing.assert_allclose(model.rollout_buffer.rewards, shaped, rtol=1e-6)
+
+
+def test_the_rollout_callback_under_vec_normalize_embeds_the_observations_ppo_stored():
+    venv = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=2))
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    seen = []
+    embed = critic_embedding(model)
+
+    def recording(obs):
+        seen.append(np.array(obs, copy=True))
+        return embed(obs)
+
+    callback = LiteeRolloutBonus(recording, alpha=0.2)
+    model.learn(total_timesteps=128, callback=callback)
+    (embedded,) = seen  # one batched call for the whole rollout
+    embedded = embedded.reshape(64, 2, 4)
+    ends = np.stack(callback._ends)
+    stored = model.rollout_buffer.observations.reshape(2, 64, 4).swapaxes(0, 1)  # PPO's update flattened it
+    # Transition t's next observation is the normalised one PPO stored at t+1, or a terminal one.
+    done = ends[:-1]
+    np.testing.assert_array_equal(embedded[:-1][~done], stored[1:][~done])
+    assert done.any(), "random CartPole episodes end inside the rollout"
+    assert not np.any(np.all(embedded[:-1][done] == stored[1:][done], axis=-1)), "terminal, not reset, observations"
+    assert np.abs(embedded).max() <= venv.clip_obs
 
 
 def test_critic_embedding_refuses_unknown_models():
