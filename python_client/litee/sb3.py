@@ -131,6 +131,14 @@ class LiteeRolloutBonus(BaseCallback):
         """The Bonus in use (None until the first rollout when made from a config)."""
         return self._holder.bonus
 
+    def _init_callback(self) -> None:
+        buffer = getattr(self.model, "rollout_buffer", None)
+        if buffer is None:
+            name = type(self.model).__name__
+            raise TypeError(f"LiteeRolloutBonus is for on-policy agents (PPO, A2C), not {name}: use LiteeVecEnv")
+        if isinstance(buffer.observations, dict):
+            raise TypeError("LiteeRolloutBonus needs array observations; use LiteeVecEnv for dict observation spaces")
+
     def _on_rollout_start(self) -> None:
         self._ends, self._terminal = [], []
 
@@ -145,8 +153,6 @@ class LiteeRolloutBonus(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         buffer = self.model.rollout_buffer
-        if isinstance(buffer.observations, dict):
-            raise TypeError("LiteeRolloutBonus needs array observations; use LiteeVecEnv for dict observation spaces")
         steps, envs = buffer.rewards.shape
         # Transition t's next observation is step t+1's, or the terminal one where t ended an episode.
         next_obs = np.concatenate([buffer.observations[1:], np.asarray(self.locals["new_obs"])[None]])

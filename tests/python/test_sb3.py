@@ -147,6 +147,13 @@ def test_the_rollout_callback_under_vec_normalize_embeds_the_observations_ppo_st
     assert np.abs(embedded).max() <= venv.clip_obs
 
 
+def test_the_rollout_callback_refuses_off_policy_agents_before_training():
+    model = SAC("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, device="cpu")
+    with pytest.raises(TypeError, match="on-policy agents .* not SAC: use LiteeVecEnv"):
+        model.learn(total_timesteps=10, callback=LiteeRolloutBonus(critic_embedding(model)))
+    assert model.num_timesteps == 0
+
+
 def test_critic_embedding_refuses_unknown_models():
     class NotAnAgent:
         policy = object()
