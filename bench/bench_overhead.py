@@ -2,7 +2,8 @@
 
 The examples: `ppo_continuous` and `ppo_sparse` (the bonus from one
 `observe_rollout` call per rollout), and `sb3_litee --algo ppo` (SB3's PPO
-through `LiteeVecEnv`, one extra critic forward and one engine call per step).
+with the `LiteeRolloutBonus` callback: one batched forward and one
+`observe_rollout` call per rollout).
 
 Each example runs `--repeats` pairs: one run with `--litee off` and one with
 its default preset, side by side (one per core, started together, so both see
@@ -13,7 +14,7 @@ The cost is the paired ratio litee / off - 1 of each pair, mean and 95% CI
 (Student t).
 `--one-at-a-time` runs the two one after the other instead.
 
-    python bench/bench_overhead.py              # both PPO examples, 6 repeats
+    python bench/bench_overhead.py              # every example, 6 pairs each
     python bench/bench_overhead.py --repeats 3 --examples ppo_sparse
 """
 

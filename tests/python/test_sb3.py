@@ -102,7 +102,8 @@ def test_terminal_observations_are_embedded_against_the_oracle():
     assert ends > 3
 
 
-def test_under_vec_normalize_the_critic_sees_normalised_observations():
+def vec_normalized_ppo():
+    """PPO on a VecNormalize'd CartPole, and its critic embedding that records every batch it embeds."""
     venv = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=2))
     model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
     seen = []
@@ -112,6 +113,11 @@ def test_under_vec_normalize_the_critic_sees_normalised_observations():
         seen.append(np.array(obs, copy=True))
         return embed(obs)
 
+    return venv, model, recording, seen
+
+
+def test_under_vec_normalize_the_critic_sees_normalised_observations():
+    venv, model, recording, seen = vec_normalized_ppo()
     model.set_env(LiteeVecEnv(model.get_env(), recording, alpha=0.2))
     steps = Steps()
     model.learn(total_timesteps=128, callback=steps)
@@ -124,15 +130,7 @@ def test_under_vec_normalize_the_critic_sees_normalised_observations():
 
 
 def test_the_rollout_callback_under_vec_normalize_embeds_the_observations_ppo_stored():
-    venv = VecNormalize(make_vec_env("CartPole-v1", n_envs=2, seed=2))
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
-    seen = []
-    embed = critic_embedding(model)
-
-    def recording(obs):
-        seen.append(np.array(obs, copy=True))
-        return embed(obs)
-
+    venv, model, recording, seen = vec_normalized_ppo()
     callback = LiteeRolloutBonus(recording, alpha=0.2)
     model.learn(total_timesteps=128, callback=callback)
     (embedded,) = seen  # one batched call for the whole rollout
