@@ -14,6 +14,17 @@ Accuracy is the largest relative error of b on probe embeddings against a
 Cholesky solve of the explicitly summed A (float64), after every row a
 contender processed. Each contender runs for about --seconds.
 
+Before each d's contenders it also measures what this machine can do at all,
+one thread, numpy's BLAS, as two bounds on any engine that meets the contract's
+accuracy by re-anchoring to the exactly summed A. Such an engine spends at least
+d^2 multiply-adds per row: d^2/2 for b against a triangular factor, d^2/2 to add
+the row to A. "batched bound" is a matrix product's rate (64 x d by d x d) over
+d^2: the rows/s if a row cost only those multiply-adds, at full product speed.
+"B = 1 bound" is the calls/s of one d x d matrix-vector product from Python:
+one pass over d^2 numbers per row, which a row at B = 1 costs at least. These
+machines share cores: the rates can halve from one minute to the next, so
+compare figures within one run.
+
     python bench/bench_engine.py            # d in {64, 256, 512}, B in {1, 16, 64}
 """
 
@@ -137,6 +148,23 @@ def exact_variances(rows, probes):
     return (y * y).sum(0)
 
 
+def blas_rates(d, seconds=0.5, windows=5):
+    """Best multiply-adds/s of a 64 x d by d x d product and of one d x d matrix-vector product per call."""
+    rng = np.random.default_rng(1)
+    square, block, vector = rng.standard_normal((d, d)), rng.standard_normal((64, d)), rng.standard_normal(d)
+    rates = []
+    for left, fmas in ((block, 64 * d * d), (vector, d * d)):
+        out, best = np.empty(left.shape), 0.0
+        for _ in range(windows):
+            start, calls = time.perf_counter(), 0
+            while time.perf_counter() - start < seconds / windows:
+                np.matmul(left, square, out=out)
+                calls += 1
+            best = max(best, calls * fmas / (time.perf_counter() - start))
+        rates.append(best)
+    return rates
+
+
 def measure(contender_cls, pool, batch, probes, seconds, windows=5):
     """Best embeddings/s over `windows` timed windows (these machines are noisy),
     and the accuracy after every row the contender processed."""
@@ -166,11 +194,17 @@ def main():
     rng = np.random.default_rng(0)
     print(f"litee {litee.__version__}, numpy {np.__version__}, torch {torch.__version__}, one thread each")
     header = f"{'d':>4} {'B':>3}  {'contender':<15} {'embeddings/s':>13} {'rows':>8} {'max rel err':>12}"
-    summary = []
+    summary, bounds = [], []
     for d in args.dims:
         pool = rng.standard_normal((min(args.rows, 125_000_000 // d), d))
         pool /= np.linalg.norm(pool, axis=1, keepdims=True)
         probes = pool[-16:]
+        gemm, gemv = blas_rates(d)
+        print(
+            f"\nd = {d}, this machine, one thread: matrix product {gemm / 1e9:.1f} G multiply-adds/s, "
+            f"batched bound {gemm / d**2:,.0f} rows/s; B = 1 bound {gemv / d**2:,.0f} rows/s"
+        )
+        bounds.append((d, gemm, gemv))
         for batch in args.batches:
             print("\n" + header)
             rates = {}
@@ -187,6 +221,10 @@ def main():
     print("|---|---|---|---|---|---|")
     for d, batch, rate, best_name, best, ratio in summary:
         print(f"| {d} | {batch} | {rate:,.0f} | {best_name} | {best:,.0f} | {ratio:.2f}x |")
+    print("\n| d | matrix product (G multiply-adds/s) | batched bound (rows/s) | B = 1 bound (rows/s) |")
+    print("|---|---|---|---|")
+    for d, gemm, gemv in bounds:
+        print(f"| {d} | {gemm / 1e9:.1f} | {gemm / d**2:,.0f} | {gemv / d**2:,.0f} |")
 
 
 if __name__ == "__main__":
