@@ -15,15 +15,15 @@ Cholesky solve of the explicitly summed A (float64), after every row a
 contender processed. Each contender runs for about --seconds.
 
 Before each d's contenders it also measures what this machine can do at all,
-one thread, numpy's BLAS, as two bounds on any engine that meets the contract's
-accuracy by re-anchoring to the exactly summed A. Such an engine spends at least
-d^2 multiply-adds per row: d^2/2 for b against a triangular factor, d^2/2 to add
-the row to A. "batched bound" is a matrix product's rate (64 x d by d x d) over
-d^2: the rows/s if a row cost only those multiply-adds, at full product speed.
-"B = 1 bound" is the calls/s of one d x d matrix-vector product from Python:
-one pass over d^2 numbers per row, which a row at B = 1 costs at least. These
-machines share cores: the rates can halve from one minute to the next, so
-compare figures within one run.
+one thread, numpy's BLAS. "batched bound" is a matrix product's rate (64 x d by
+d x d) over d^2. An engine that meets the contract's accuracy by re-anchoring to
+the exactly summed A spends at least d^2 multiply-adds per row (d^2/2 for b
+against a d x d triangular state, d^2/2 to add the row to A), so it cannot
+observe more rows/s than that. "one pass at B = 1" is the calls/s of one d x d
+matrix-vector product from Python: what streaming d^2 numbers per call costs
+here, the yardstick for B = 1, where a row is bound by streaming its state.
+These machines share cores: the rates can halve from one minute to the next,
+so compare figures within one run.
 
     python bench/bench_engine.py            # d in {64, 256, 512}, B in {1, 16, 64}
 """
@@ -202,7 +202,7 @@ def main():
         gemm, gemv = blas_rates(d)
         print(
             f"\nd = {d}, this machine, one thread: matrix product {gemm / 1e9:.1f} G multiply-adds/s, "
-            f"batched bound {gemm / d**2:,.0f} rows/s; B = 1 bound {gemv / d**2:,.0f} rows/s"
+            f"batched bound {gemm / d**2:,.0f} rows/s; one pass at B = 1 {gemv / d**2:,.0f} calls/s"
         )
         bounds.append((d, gemm, gemv))
         for batch in args.batches:
@@ -221,7 +221,7 @@ def main():
     print("|---|---|---|---|---|---|")
     for d, batch, rate, best_name, best, ratio in summary:
         print(f"| {d} | {batch} | {rate:,.0f} | {best_name} | {best:,.0f} | {ratio:.2f}x |")
-    print("\n| d | matrix product (G multiply-adds/s) | batched bound (rows/s) | B = 1 bound (rows/s) |")
+    print("\n| d | matrix product (G multiply-adds/s) | batched bound (rows/s) | one pass at B = 1 (calls/s) |")
     print("|---|---|---|---|")
     for d, gemm, gemv in bounds:
         print(f"| {d} | {gemm / 1e9:.1f} | {gemm / d**2:,.0f} | {gemv / d**2:,.0f} |")
