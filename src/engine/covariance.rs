@@ -191,23 +191,22 @@ impl Covariance {
         let dim = self.dim();
         lower_rank_update(&mut self.exact, &self.pending);
         self.pending.clear();
-        // Factored in the old factor's place: a fresh d×d buffer each time
-        // costs page faults.
-        self.factor.copy_from(&self.exact);
+        let mut factor = self.exact.clone();
         // `exact` is λI plus outer products, positive definite for λ > 0.
         // Should rounding ever break that, a tiny diagonal shift restores it.
         let mut shift = 0.0;
-        while !cholesky_in_place(&mut self.factor) {
+        while !cholesky_in_place(&mut factor) {
             shift = if shift == 0.0 {
                 1e-12 * self.exact.diagonal().max()
             } else {
                 shift * 100.0
             };
-            self.factor.copy_from(&self.exact);
+            factor.copy_from(&self.exact);
             for i in 0..dim {
-                self.factor[(i, i)] += shift;
+                factor[(i, i)] += shift;
             }
         }
+        self.factor = factor;
     }
 
     /// Checks that deserialised parts fit together, so a crafted state can

@@ -102,41 +102,20 @@ pub fn lower_solve_rows(l: &[f64], n: usize, rows: &mut [f64]) {
             }
             // Updates from the entries already solved (k < c).
             strip_update::<true>(&strip, STRIP, c, group, n, &mut acc);
-            solve_strip_triangle(&strip[c * STRIP..], width, &inverse, &mut acc, count);
+            // The strip's own triangle, entry by entry; the rows interleave so
+            // their dependency chains overlap.
+            for q in 0..width {
+                let line = &strip[(c + q) * STRIP..(c + q + 1) * STRIP];
+                for acc in acc.iter_mut().take(count) {
+                    let solved = acc[q] * inverse[q];
+                    acc[q] = solved;
+                    for j in q + 1..width {
+                        acc[j] = (-solved).mul_add(line[j], acc[j]);
+                    }
+                }
+            }
             for (r, acc) in acc.iter().take(count).enumerate() {
                 group[r * n + c..r * n + c + width].copy_from_slice(&acc[..width]);
-            }
-        }
-    }
-}
-
-/// Solves the strip's own triangle for the first `count` rows of `acc`:
-/// entry `q` becomes `acc[q] · inverse[q]` and then updates every later entry
-/// `j` by `fma(−y_q, line_q[j], ·)`, with `line_q` the 32 values at
-/// `lines[q · 32..]`. A full strip of four rows takes AVX-512 registers, the
-/// same operations in the same order with the lanes `j ≤ q` masked.
-#[inline(always)]
-fn solve_strip_triangle(
-    lines: &[f64],
-    width: usize,
-    inverse: &[f64; STRIP],
-    acc: &mut [[f64; STRIP]; TILE_ROWS],
-    count: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    if width == STRIP && count == TILE_ROWS && std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: avx512f is available; the function checks the lengths.
-        unsafe { avx512::solve_strip_triangle(lines, inverse, acc) };
-        return;
-    }
-    // Entry by entry; the rows interleave so their dependency chains overlap.
-    for q in 0..width {
-        let line = &lines[q * STRIP..(q + 1) * STRIP];
-        for acc in acc.iter_mut().take(count) {
-            let solved = acc[q] * inverse[q];
-            acc[q] = solved;
-            for j in q + 1..width {
-                acc[j] = (-solved).mul_add(line[j], acc[j]);
             }
         }
     }
@@ -186,9 +165,8 @@ fn strip_update<const SUBTRACT: bool>(
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use std::arch::x86_64::{
-        __m512d, _mm512_fmadd_pd, _mm512_fnmadd_pd, _mm512_loadu_pd, _mm512_mask3_fnmadd_pd,
-        _mm512_mask_mov_pd, _mm512_mul_pd, _mm512_permutexvar_pd, _mm512_set1_epi64,
-        _mm512_set1_pd, _mm512_storeu_pd,
+        __m512d, _mm512_fmadd_pd, _mm512_fnmadd_pd, _mm512_loadu_pd, _mm512_set1_pd,
+        _mm512_storeu_pd,
     };
 
     use super::{STRIP, TILE_ROWS};
@@ -229,47 +207,6 @@ mod avx512 {
         for (sums, acc) in sums.iter().zip(acc.iter_mut()) {
             for q in 0..4 {
                 unsafe { _mm512_storeu_pd(acc[8 * q..].as_mut_ptr(), sums[q]) };
-            }
-        }
-    }
-
-    /// [`super::solve_strip_triangle`] for a full strip of four rows, the
-    /// 32 entries of each row in four registers. `permutexvar` broadcasts
-    /// entry `q`, `mul` rounds `y_q = acc[q] · inverse[q]` as the portable
-    /// loop does, and `mask3_fnmadd` updates only the lanes `j > q`, each
-    /// rounding once, exactly as `fma(−y_q, line_q[j], acc[j])`.
-    #[target_feature(enable = "avx512f")]
-    pub(super) fn solve_strip_triangle(
-        lines: &[f64],
-        inverse: &[f64; STRIP],
-        acc: &mut [[f64; STRIP]; TILE_ROWS],
-    ) {
-        assert!(lines.len() >= STRIP * STRIP);
-        // SAFETY (all loads and stores below): `acc` rows hold 32 values and
-        // every line read lies inside `lines` (asserted).
-        let mut sums: [[__m512d; 4]; TILE_ROWS] = std::array::from_fn(|r| {
-            std::array::from_fn(|p| unsafe { _mm512_loadu_pd(acc[r][8 * p..].as_ptr()) })
-        });
-        for q in 0..STRIP {
-            let (block, lane) = (q / 8, q % 8);
-            let base = lines[q * STRIP..].as_ptr();
-            let line: [__m512d; 4] =
-                std::array::from_fn(|p| unsafe { _mm512_loadu_pd(base.add(8 * p)) });
-            let pick = _mm512_set1_epi64(lane as i64);
-            let scale = _mm512_set1_pd(inverse[q]);
-            let later = (0xFFu16 << (lane + 1)) as u8;
-            for sums in sums.iter_mut() {
-                let solved = _mm512_mul_pd(_mm512_permutexvar_pd(pick, sums[block]), scale);
-                sums[block] = _mm512_mask_mov_pd(sums[block], 1 << lane, solved);
-                sums[block] = _mm512_mask3_fnmadd_pd(solved, line[block], sums[block], later);
-                for p in block + 1..4 {
-                    sums[p] = _mm512_fnmadd_pd(solved, line[p], sums[p]);
-                }
-            }
-        }
-        for (sums, acc) in sums.iter().zip(acc.iter_mut()) {
-            for p in 0..4 {
-                unsafe { _mm512_storeu_pd(acc[8 * p..].as_mut_ptr(), sums[p]) };
             }
         }
     }
@@ -344,33 +281,16 @@ pub fn cholesky_in_place(a: &mut nalgebra::DMatrix<f64>) -> bool {
                 axpy(-column[c], &column[c..], target);
             }
         }
-        // Trailing update: A22 -= P Pᵀ (lower triangle), P the panel below,
-        // read where it lies: its columns are not among those written.
+        // Trailing update: A22 -= P Pᵀ (lower triangle), P the panel below.
         let rest = n - k0 - kb;
-        let data = a.as_mut_slice().as_mut_ptr();
-        for c0 in (0..rest).step_by(NB) {
-            let (top, w) = (k0 + kb + c0, NB.min(rest - c0));
-            // SAFETY: the product reads rows top..n and top..top + w of the
-            // panel columns k0..k0 + kb and writes rows top..n of columns
-            // top..top + w, all inside the n×n column-major `a`; the columns
-            // read and written are disjoint.
-            unsafe {
-                matrixmultiply::dgemm(
-                    n - top,
-                    kb,
-                    w,
-                    -1.0,
-                    data.add(k0 * n + top),
-                    1,
-                    n as isize,
-                    data.add(k0 * n + top),
-                    n as isize,
-                    1,
-                    1.0,
-                    data.add(top * n + top),
-                    1,
-                    n as isize,
-                );
+        if rest > 0 {
+            let panel = a.view((k0 + kb, k0), (rest, kb)).into_owned();
+            for c0 in (0..rest).step_by(NB) {
+                let w = NB.min(rest - c0);
+                let left = panel.rows(c0, rest - c0);
+                let right = panel.rows(c0, w).transpose();
+                a.view_mut((k0 + kb + c0, k0 + kb + c0), (rest - c0, w))
+                    .gemm(-1.0, &left, &right, 1.0);
             }
         }
     }
@@ -548,8 +468,8 @@ mod tests {
     #[test]
     fn lower_solve_is_the_same_for_one_row_or_many() {
         // Three rows take the column-by-column loop, nine the strips (two full
-        // register tiles, AVX-512 where the CPU has it, and one row); -0.0
-        // entries check that masked lanes keep their exact bits.
+        // register tiles and one row); -0.0 entries check that every path
+        // keeps the same bits, zeros' signs included.
         for (n, count) in [1, 4, 7, 23, 32, 70, 100]
             .into_iter()
             .flat_map(|n| [(n, 3), (n, 9)])
