@@ -21,7 +21,6 @@ The cost is the paired ratio litee / off - 1 of each pair, mean and 95% CI
 from __future__ import annotations
 
 import argparse
-import math
 import re
 import subprocess
 import sys
@@ -30,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stats import mean_ci
+
 ROOT = Path(__file__).resolve().parents[1]
 
 RUNS = {  # example name: script, then its arguments
@@ -37,8 +38,6 @@ RUNS = {  # example name: script, then its arguments
     "ppo_sparse": ["ppo_sparse", "--env-id", "MiniGrid-DoorKey-8x8-v0", "--total-timesteps", "81920", "--no-progress"],
     "sb3_ppo": ["sb3_litee", "--algo", "ppo", "--env-id", "Swimmer-v5", "--total-timesteps", "32768"],
 }
-
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
 def start(example: str, litee: list[str], folder: Path) -> subprocess.Popen:
@@ -87,9 +86,9 @@ def main() -> None:
             cost = np.array(on) / np.array(off) - 1
             pairs = ", ".join(f"{a:,.0f}/{b:,.0f}" for a, b in zip(on, off))
             print(f"  {example} repeats, litee/off steps/s: {pairs}", flush=True)
-            half = T95.get(len(cost) - 1, 1.96) * cost.std(ddof=1) / math.sqrt(len(cost)) if len(cost) > 1 else math.nan
+            mean, half = mean_ci(cost)
             print(
-                f"{example:<16} {np.mean(off):>12,.0f} {np.mean(on):>14,.0f} {cost.mean():>+9.1%} ± {half:.1%}",
+                f"{example:<16} {np.mean(off):>12,.0f} {np.mean(on):>14,.0f} {mean:>+9.1%} ± {half:.1%}",
                 flush=True,
             )
 

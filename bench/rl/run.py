@@ -38,6 +38,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))  # for bench/stats.py, shared with bench_overhead.py
+
+from stats import mean_ci, welch  # noqa: E402
+
 RESULTS = Path(__file__).resolve().parent / "results"
 EXAMPLES = ROOT / "examples"
 
@@ -97,13 +101,6 @@ TASKS = {
 # Variants with fewer seeds (pilots) are drawn without their confidence band.
 BAND_SEEDS = 5
 
-# Two-sided 95% Student t quantiles by degrees of freedom.
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
-
-
-def t95(dof: float) -> float:
-    return T95.get(int(dof), 1.96) if dof >= 1 else float("nan")
-
 
 def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> tuple[str, int, int]:
     out.mkdir(parents=True, exist_ok=True)
@@ -153,22 +150,6 @@ def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
     first = np.flatnonzero(~np.isnan(values))
     values[: first[0] if first.size else len(values)] = values[first[0]] if first.size else 0.0
     return np.array(steps), values, sps
-
-
-def mean_ci(samples: np.ndarray) -> tuple[float, float]:
-    n = len(samples)
-    mean = float(np.mean(samples))
-    if n < 2:
-        return mean, float("nan")
-    return mean, t95(n - 1) * float(np.std(samples, ddof=1)) / math.sqrt(n)
-
-
-def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Mean difference a - b and its 95% half-width (Welch's t)."""
-    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
-    se = math.sqrt(va + vb)
-    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)) if se > 0 else len(a) + len(b) - 2
-    return float(np.mean(a) - np.mean(b)), t95(dof) * se
 
 
 def report(name: str, task: dict, folder: Path) -> str:
