@@ -146,9 +146,7 @@ class LiteeRolloutBonus(BaseCallback):
         dones, infos = self.locals["dones"], self.locals["infos"]
         step = len(self._ends)
         self._ends.append(np.array(dones, dtype=bool))
-        for i in np.flatnonzero(dones):
-            if "terminal_observation" in infos[i]:
-                self._terminal.append((step, i, infos[i]["terminal_observation"]))
+        self._terminal += [(step, i, infos[i]["terminal_observation"]) for i in _ended_with_terminal(dones, infos)]
         return True
 
     def _on_rollout_end(self) -> None:
@@ -166,9 +164,14 @@ class LiteeRolloutBonus(BaseCallback):
         self.logger.record("rollout/litee_bonus", float(out.reward.mean()))
 
 
+def _ended_with_terminal(dones: np.ndarray, infos: list[dict]) -> list[int]:
+    """The sub-envs whose episode ended this step and whose info holds the real next observation."""
+    return [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]]
+
+
 def _next_observations(obs: Any, dones: np.ndarray, infos: list[dict]) -> Any:
     """Each sub-env's next observation: the terminal one where an episode ended."""
-    ended = [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]]
+    ended = _ended_with_terminal(dones, infos)
     if not ended:
         return obs
     if isinstance(obs, dict):
