@@ -10,6 +10,10 @@ use crate::error::{Error, Result};
 /// The largest `dim` the engine accepts; transports may set a lower limit.
 pub const MAX_DIM: usize = 8192;
 
+/// The largest `α`: with every raw bonus bounded (see `MAX_NORM_OVER_RIDGE`),
+/// `α·β̃` then stays finite.
+pub const MAX_ALPHA: f64 = 1e100;
+
 /// How a raw bonus is drawn from the variance `b`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -157,10 +161,10 @@ impl Config {
                 reason: format!("must be finite and > 0, got {}", self.ridge),
             });
         }
-        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+        if !(0.0..=MAX_ALPHA).contains(&self.alpha) {
             return Err(Error::InvalidConfig {
                 field: "alpha",
-                reason: format!("must be finite and >= 0, got {}", self.alpha),
+                reason: format!("must be in 0..={MAX_ALPHA:e}, got {}", self.alpha),
             });
         }
         Ok(())

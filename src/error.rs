@@ -39,6 +39,12 @@ pub enum Error {
     /// `env_ids` are missing where the scope needs them, or do not match the batch.
     #[error("env ids: {0}")]
     EnvIds(String),
+    /// Finite input whose arithmetic would leave float64's range.
+    #[error("refused, its arithmetic would overflow: {reason}")]
+    Overflow {
+        /// Which row or counter, and the limit it would pass.
+        reason: String,
+    },
     /// Exported state bytes that cannot be imported.
     #[error("invalid state: {0}")]
     InvalidState(String),
@@ -53,6 +59,7 @@ impl Error {
             Error::EmptyBatch => "empty_batch",
             Error::NonFinite { .. } => "non_finite",
             Error::EnvIds(_) => "bad_env_ids",
+            Error::Overflow { .. } => "overflow",
             Error::InvalidState(_) => "invalid_state",
         }
     }

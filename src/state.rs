@@ -76,22 +76,23 @@ impl Engine {
     /// version, checksum and the consistency of every part.
     pub fn import(bytes: &[u8]) -> Result<Engine> {
         let payload = STATE.decode(bytes).map_err(Error::InvalidState)?;
-        let engine: Engine = rmp_serde::from_slice(payload)
+        let mut engine: Engine = rmp_serde::from_slice(payload)
             .map_err(|e| Error::InvalidState(format!("undecodable payload: {e}")))?;
-        engine.check()?;
+        engine.restore()?;
         Ok(engine)
     }
 
-    fn check(&self) -> Result<()> {
+    /// Checks every part of a decoded state and sets what is derived.
+    fn restore(&mut self) -> Result<()> {
         self.config
             .validate()
             .map_err(|e| Error::InvalidState(e.to_string()))?;
-        let dim = self.config.dim;
-        match (&self.matrices, self.config.scope) {
-            (Matrices::Run(cov), crate::Scope::Run) => cov.check(dim)?,
+        let (dim, ridge) = (self.config.dim, self.config.ridge);
+        match (&mut self.matrices, self.config.scope) {
+            (Matrices::Run(cov), crate::Scope::Run) => cov.restore(dim, ridge)?,
             (Matrices::Episode(envs), crate::Scope::Episode) => {
-                for cov in envs.values() {
-                    cov.check(dim)?;
+                for cov in envs.values_mut() {
+                    cov.restore(dim, ridge)?;
                 }
             }
             _ => {

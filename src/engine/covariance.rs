@@ -34,6 +34,76 @@ pub const CANCELLATION_GUARD: f64 = 1e6;
 /// Rows of a query that share one pass over the factor.
 const QUERY_CHUNK: usize = 16;
 
+/// The largest `‖φ‖²/λ` a row may have. It bounds every `b` the row can be
+/// given (`b ≤ ‖φ‖²/λ`), so `b`, `β` and the moments of `β²` stay far
+/// inside float64.
+pub const MAX_NORM_OVER_RIDGE: f64 = 1e100;
+
+/// The largest trace `A` may reach. Under it every entry, every sum the
+/// factorisation forms and its largest diagonal shift stay finite.
+pub const MAX_TRACE: f64 = 1e290;
+
+/// Growing diagonal shifts re-anchoring tries before the one that cannot fail.
+const SHIFT_TRIES: usize = 8;
+
+/// The smallest `L_ii²/λ` an imported factor may have. This engine's own
+/// pivots are at least about `1e-16·λ` (rounding of a diagonal that is at
+/// least `λ`, or the smallest shift), so this refuses only crafted anchors
+/// that would make `b` leave float64.
+const MIN_PIVOT_OVER_RIDGE: f64 = 1e-20;
+
+/// `‖φ‖²`, as the admission checks and the trace both sum it.
+pub fn squared_norm(phi: &[f64]) -> f64 {
+    dot(phi, phi)
+}
+
+/// The trace of `λI` of size `dim`, summed as [`Covariance`] sums its diagonal.
+pub fn prior_trace(dim: usize, ridge: f64) -> f64 {
+    (0..dim).map(|_| ridge).sum()
+}
+
+/// The Cholesky factor of `exact`, which is `λI` plus outer products and so
+/// positive definite. Should rounding ever break that, the first of a few
+/// growing diagonal shifts that restores it; the last is twice the largest
+/// absolute row sum, which makes the matrix strictly diagonally dominant
+/// (Gershgorin), so this always ends with a factor.
+fn factorize(exact: &DMatrix<f64>) -> DMatrix<f64> {
+    let mut factor = exact.clone();
+    if cholesky_in_place(&mut factor) {
+        return factor;
+    }
+    let dim = exact.nrows();
+    let entry = |i: usize, j: usize| exact[(i.max(j), i.min(j))].abs();
+    let dominant = 2.0
+        * (0..dim)
+            .map(|i| (0..dim).map(|j| entry(i, j)).sum::<f64>())
+            .fold(0.0, f64::max);
+    let shifted = |factor: &mut DMatrix<f64>, shift: f64| {
+        factor.copy_from(exact);
+        for i in 0..dim {
+            factor[(i, i)] += shift;
+        }
+        cholesky_in_place(factor)
+    };
+    let mut shift = 1e-12 * exact.diagonal().max();
+    for _ in 0..SHIFT_TRIES {
+        if shift >= dominant {
+            break;
+        }
+        if shifted(&mut factor, shift) {
+            return factor;
+        }
+        shift *= 100.0;
+    }
+    shifted(&mut factor, dominant);
+    factor
+}
+
+/// The sum of the diagonal of `exact`, in index order.
+fn anchor_trace(exact: &DMatrix<f64>) -> f64 {
+    (0..exact.nrows()).map(|i| exact[(i, i)]).sum()
+}
+
 /// Rows kept beside the anchor before it is factored again: about `d/2`,
 /// balancing the `O(k·d)` per-row correction against the `O(d³)` factoring.
 pub fn pending_capacity(dim: usize) -> usize {
@@ -83,6 +153,10 @@ pub struct Covariance {
     solved: Vec<f64>,
     /// `S`, row-major `capacity×capacity`; its first `k` rows are set.
     small: Vec<f64>,
+    /// `trace(A)`: the anchor's diagonal, then each pending row's `‖φ‖²`,
+    /// summed in that order. Derived, so an import recomputes it.
+    #[serde(skip)]
+    trace: f64,
 }
 
 impl Covariance {
@@ -95,7 +169,13 @@ impl Covariance {
             pending: Vec::new(),
             solved: vec![0.0; dim * capacity],
             small: vec![0.0; capacity * capacity],
+            trace: prior_trace(dim, ridge),
         }
+    }
+
+    /// `trace(A)`, which [`MAX_TRACE`] bounds.
+    pub fn trace(&self) -> f64 {
+        self.trace
     }
 
     /// The embedding length.
@@ -184,40 +264,30 @@ impl Covariance {
         row[..k].copy_from_slice(&h[..k]);
         row[k] = (1.0 + b).sqrt();
         self.pending.extend_from_slice(phi);
+        self.trace += squared_norm(phi);
     }
 
     /// Adds the pending rows to the anchor and factors it again.
     fn reanchor(&mut self) {
-        let dim = self.dim();
         lower_rank_update(&mut self.exact, &self.pending);
         self.pending.clear();
-        let mut factor = self.exact.clone();
-        // `exact` is λI plus outer products, positive definite for λ > 0.
-        // Should rounding ever break that, a tiny diagonal shift restores it.
-        let mut shift = 0.0;
-        while !cholesky_in_place(&mut factor) {
-            shift = if shift == 0.0 {
-                1e-12 * self.exact.diagonal().max()
-            } else {
-                shift * 100.0
-            };
-            factor.copy_from(&self.exact);
-            for i in 0..dim {
-                factor[(i, i)] += shift;
-            }
-        }
-        self.factor = factor;
+        self.factor = factorize(&self.exact);
+        self.trace = anchor_trace(&self.exact);
     }
 
-    /// Checks that deserialised parts fit together, so a crafted state can
-    /// never make later calls panic.
-    pub(crate) fn check(&self, dim: usize) -> Result<()> {
+    /// Checks that deserialised parts fit together and are a state this
+    /// engine could have reached, so a crafted state can never make later
+    /// calls panic, loop or leave float64: the anchor's diagonal is at least
+    /// `ridge`, the factor is this engine's own factorisation of the anchor
+    /// (so the anchor is positive definite), the trace is within
+    /// [`MAX_TRACE`], and the pending rows' solved rows and `S` are what
+    /// observing them again from the anchor gives. Sets the derived trace.
+    pub(crate) fn restore(&mut self, dim: usize, ridge: f64) -> Result<()> {
+        let invalid = |what: &str| Err(Error::InvalidState(format!("covariance {what}")));
         let capacity = pending_capacity(dim);
         let square = |m: &DMatrix<f64>| m.nrows() == dim && m.ncols() == dim;
         if !square(&self.exact) || !square(&self.factor) {
-            return Err(Error::InvalidState(format!(
-                "covariance matrices are not {dim}x{dim}"
-            )));
+            return invalid(&format!("matrices are not {dim}x{dim}"));
         }
         let rows = self.pending.len();
         if !rows.is_multiple_of(dim)
@@ -225,9 +295,7 @@ impl Covariance {
             || self.solved.len() != dim * capacity
             || self.small.len() != capacity * capacity
         {
-            return Err(Error::InvalidState(
-                "covariance has malformed pending rows".into(),
-            ));
+            return invalid("has malformed pending rows");
         }
         let finite = [
             self.exact.as_slice(),
@@ -238,13 +306,65 @@ impl Covariance {
         ]
         .iter()
         .all(|part| part.iter().all(|v| v.is_finite()));
-        let factor_ok = (0..dim).all(|i| self.factor[(i, i)] > 0.0);
-        let small_ok = (0..rows / dim).all(|i| self.small[i * capacity + i] >= 1.0);
-        if !finite || !factor_ok || !small_ok {
-            return Err(Error::InvalidState(
-                "covariance has non-finite entries or bad pivots".into(),
-            ));
+        if !finite {
+            return invalid("has non-finite entries");
         }
+        if (0..dim).any(|i| self.exact[(i, i)] < ridge) {
+            return invalid("anchor has a diagonal entry below the ridge");
+        }
+        if self.exact.iter().any(|v| v.abs() > MAX_TRACE) {
+            return invalid(&format!("anchor has an entry over {MAX_TRACE:e}"));
+        }
+        if (0..dim).any(|i| self.factor[(i, i)].powi(2) < MIN_PIVOT_OVER_RIDGE * ridge) {
+            return invalid("factor has a pivot too small for its ridge");
+        }
+        let row_limit = MAX_NORM_OVER_RIDGE * ridge;
+        if self
+            .pending
+            .chunks_exact(dim)
+            .any(|phi| squared_norm(phi) > row_limit)
+        {
+            return invalid("has a pending row over the row limit");
+        }
+        let trace = self
+            .pending
+            .chunks_exact(dim)
+            .fold(anchor_trace(&self.exact), |t, phi| t + squared_norm(phi));
+        if trace > MAX_TRACE {
+            return invalid(&format!("trace {trace:e} is over the limit {MAX_TRACE:e}"));
+        }
+        if factorize(&self.exact) != self.factor {
+            return invalid("factor is not the factorisation of its anchor");
+        }
+        let mut replayed = Covariance {
+            exact: self.exact.clone(),
+            factor: self.factor.clone(),
+            pending: Vec::with_capacity(rows),
+            solved: vec![0.0; dim * capacity],
+            small: vec![0.0; capacity * capacity],
+            trace: anchor_trace(&self.exact),
+        };
+        replayed.observe(&self.pending, &mut Vec::new());
+        let k = rows / dim;
+        let live_columns = |c: &Covariance| -> Vec<f64> {
+            c.solved
+                .chunks_exact(capacity)
+                .flat_map(|line| line[..k].iter().copied())
+                .collect()
+        };
+        let live_small = |c: &Covariance| -> Vec<f64> {
+            (0..k)
+                .flat_map(|r| c.small[r * capacity..r * capacity + r + 1].iter().copied())
+                .collect()
+        };
+        if replayed.pending != self.pending
+            || replayed.exact != self.exact
+            || live_columns(&replayed) != live_columns(self)
+            || live_small(&replayed) != live_small(self)
+        {
+            return invalid("pending rows do not match their solved rows");
+        }
+        self.trace = trace;
         Ok(())
     }
 }

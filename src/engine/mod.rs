@@ -13,7 +13,10 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-pub use covariance::{pending_capacity, prior_variances, Covariance, CANCELLATION_GUARD};
+pub use covariance::{
+    pending_capacity, prior_trace, prior_variances, squared_norm, Covariance, CANCELLATION_GUARD,
+    MAX_NORM_OVER_RIDGE, MAX_TRACE,
+};
 pub use moments::RunningMoments;
 pub use stream::NormalStream;
 
@@ -102,6 +105,10 @@ impl Engine {
     /// scope and checked but unused in `run` scope. On error nothing changes.
     pub fn observe(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
         let count = self.check_batch(rows, env_ids)?;
+        self.check_traces(rows, env_ids)?;
+        let total = self.rows.checked_add(count as u64).ok_or(Error::Overflow {
+            reason: "the run's row counter would pass 2^64".into(),
+        })?;
         let (dim, ridge) = (self.config.dim, self.config.ridge);
         let variance = match &mut self.matrices {
             Matrices::Run(cov) => {
@@ -123,7 +130,7 @@ impl Engine {
         let bonus = self.raw_bonuses(&variance, Stream::Observe);
         self.moments.update(&bonus);
         let reward = self.rewards(&bonus);
-        self.rows += count as u64;
+        self.rows = total;
         self.last = LastBatch::of(&bonus, &reward);
         Ok(Bonuses {
             variance,
@@ -215,6 +222,18 @@ impl Engine {
                 value: rows[i],
             });
         }
+        let limit = MAX_NORM_OVER_RIDGE * self.config.ridge;
+        for (row, phi) in rows.chunks_exact(dim).enumerate() {
+            let norm = squared_norm(phi);
+            if !norm.is_finite() || norm > limit {
+                return Err(Error::Overflow {
+                    reason: format!(
+                        "row {row} has squared norm {norm:e}, over {MAX_NORM_OVER_RIDGE:e} x ridge ({:e})",
+                        self.config.ridge
+                    ),
+                });
+            }
+        }
         let count = rows.len() / dim;
         match (env_ids, self.config.scope) {
             (None, Scope::Episode) => Err(Error::EnvIds(
@@ -225,6 +244,46 @@ impl Engine {
                 ids.len()
             ))),
             _ => Ok(count),
+        }
+    }
+
+    /// Checks that observing the batch keeps every matrix's trace within
+    /// [`MAX_TRACE`], summing each matrix's rows in the order it takes them.
+    fn check_traces(&self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<()> {
+        let dim = self.config.dim;
+        let within = |start: f64, members: &mut dyn Iterator<Item = usize>, whose: String| {
+            let mut trace = start;
+            for row in members {
+                trace += squared_norm(&rows[row * dim..(row + 1) * dim]);
+                if trace > MAX_TRACE {
+                    return Err(Error::Overflow {
+                        reason: format!(
+                            "row {row} would take the trace of {whose} to {trace:e}, over {MAX_TRACE:e}"
+                        ),
+                    });
+                }
+            }
+            Ok(())
+        };
+        match &self.matrices {
+            Matrices::Run(cov) => within(
+                cov.trace(),
+                &mut (0..rows.len() / dim),
+                "the run's matrix".into(),
+            ),
+            Matrices::Episode(envs) => {
+                for (id, members) in group_rows(env_ids.unwrap_or_default()) {
+                    let start = envs
+                        .get(&id)
+                        .map_or_else(|| prior_trace(dim, self.config.ridge), Covariance::trace);
+                    within(
+                        start,
+                        &mut members.into_iter(),
+                        format!("env {id}'s matrix"),
+                    )?;
+                }
+                Ok(())
+            }
         }
     }
 

@@ -6,6 +6,13 @@ use serde::{Deserialize, Serialize};
 /// Added to the variance before its square root, as in gymnasium.
 const EPSILON: f64 = 1e-8;
 
+/// Bounds on imported moments. Every raw bonus is far below 1e110 (see
+/// `MAX_NORM_OVER_RIDGE`), so a real run stays inside them, and inside them
+/// every product of a merge stays finite.
+const MAX_MEAN: f64 = 1e120;
+const MAX_VAR: f64 = 1e240;
+const MAX_COUNT: f64 = 1e30;
+
 /// Mean, population variance and (fractional) count of every raw bonus seen.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunningMoments {
@@ -54,11 +61,10 @@ impl RunningMoments {
 
     /// Whether every moment is a finite number in range (for imported state).
     pub(crate) fn is_valid(&self) -> bool {
-        self.mean.is_finite()
-            && self.var.is_finite()
-            && self.var >= 0.0
-            && self.count.is_finite()
+        self.mean.abs() <= MAX_MEAN
+            && (0.0..=MAX_VAR).contains(&self.var)
             && self.count > 0.0
+            && self.count <= MAX_COUNT
     }
 }
 

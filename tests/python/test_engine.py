@@ -139,7 +139,22 @@ BAD_BATCHES = [
     ("three dims", np.zeros((1, 1, 4)), None, "got 3 dimensions"),
     ("too many env ids", np.ones((2, 4)), [0, 1, 2], "3 env ids for 2 rows"),
     ("negative env id", np.ones((1, 4)), [-1], "must be >= 0"),
+    ("norm overflows", np.full((2, 4), 1e200), None, "row 0 has squared norm inf"),
+    ("norm over the limit", np.full((1, 4), 1e51), None, "row 0 has squared norm 4e102, over 1e100 x ridge"),
 ]
+
+
+@pytest.mark.parametrize("value", [1e200, 1.4e154, -1e300])
+def test_huge_finite_rows_are_refused_and_the_run_goes_on(value):
+    # Such a row once left inf in the matrix, and the next ordinary rows hung
+    # the engine for good.
+    bonus = litee.Bonus(dim=4)
+    with pytest.raises(litee.LiteeError, match="would overflow"):
+        bonus.observe(np.full((2, 4), value))
+    rows = np.random.default_rng(0).normal(size=(600, 4))
+    out = bonus.observe(rows)
+    assert np.isfinite(out.bonus).all() and (out.variance > 0).all()
+    np.testing.assert_allclose(out.variance, Oracle(4).observe(rows)[0], rtol=1e-9)
 
 
 @pytest.mark.parametrize("scope", ["run", "episode"])
@@ -167,7 +182,8 @@ def test_episode_scope_requires_env_ids():
         (dict(dim=0), "dim must be in 1..="),
         (dict(dim=3, ridge=0.0), "ridge must be finite and > 0"),
         (dict(dim=3, ridge=float("nan")), "ridge must be finite"),
-        (dict(dim=3, alpha=-1.0), "alpha must be finite and >= 0"),
+        (dict(dim=3, alpha=-1.0), "alpha must be in 0..=1e100"),
+        (dict(dim=3, alpha=1e101), "alpha must be in 0..=1e100"),
         (dict(dim=3, mode="greedy"), 'mode must be one of ucb, ts, got "greedy"'),
         (dict(dim=3, scope="global"), "scope must be one of run, episode"),
         (dict(dim=3, form="cubic"), "form must be one of sqrt, quadratic"),

@@ -251,6 +251,23 @@ def test_errors_reach_the_client_as_lite_errors_with_codes(server):
         litee.Bonus(D).snapshot()
 
 
+def test_a_huge_finite_row_is_refused_and_the_server_serves_everyone(tmp_path):
+    # Such a row once hung the server: no client got a reply and SIGTERM was ignored.
+    with Server("--bind", f"ipc://{tmp_path}/litee.sock", "--data-dir", str(tmp_path / "data")) as server:
+        hostile = litee.Bonus(4, backend=server.address, run="hostile")
+        other = litee.Bonus(4, backend=server.address, run="other")
+        with pytest.raises(litee.LiteeError, match="would overflow") as caught:
+            hostile.observe(np.full((2, 4), 1e200))
+        assert caught.value.code == "overflow"
+        rng = np.random.default_rng(1)
+        for bonus in (hostile, other):
+            assert np.isfinite(bonus.observe(rng.standard_normal((300, 4))).bonus).all()
+        assert hostile.stats()["rows"] == 300
+        hostile.close()
+        other.close()
+        assert server.stop(signal.SIGTERM) == 0
+
+
 def test_no_server_is_a_clear_error(tmp_path):
     started = time.monotonic()
     with pytest.raises(litee.ServerUnavailable, match="no reply from litee-server .* after 2 tries"):
