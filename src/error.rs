@@ -45,6 +45,9 @@ pub enum Error {
         /// Which row or counter, and the limit it would pass.
         reason: String,
     },
+    /// A state or message that could not be serialised; nothing was written.
+    #[error("could not encode: {0}")]
+    Encode(String),
     /// Exported state bytes that cannot be imported.
     #[error("invalid state: {0}")]
     InvalidState(String),
@@ -61,7 +64,19 @@ impl Error {
             Error::EnvIds(_) => "bad_env_ids",
             Error::Overflow { .. } => "overflow",
             Error::InvalidState(_) => "invalid_state",
+            Error::Encode(_) => "encode_failed",
         }
+    }
+}
+
+/// `text` quoted and escaped for a message or a log line, cut after its
+/// first 64 characters: what a client sent is never echoed at length, and a
+/// newline in it cannot forge a log line.
+pub fn quoted(text: &str) -> String {
+    const SHOWN: usize = 64;
+    match text.char_indices().nth(SHOWN) {
+        None => format!("{text:?}"),
+        Some((cut, _)) => format!("{:?}... ({} bytes)", &text[..cut], text.len()),
     }
 }
 

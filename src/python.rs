@@ -216,13 +216,14 @@ impl PyEngine {
         dict.set_item("last_mean_bonus", s.last_mean_bonus)?;
         dict.set_item("last_max_bonus", s.last_max_bonus)?;
         dict.set_item("last_mean_reward", s.last_mean_reward)?;
+        dict.set_item("bytes", s.bytes)?;
         Ok(dict)
     }
 
     /// The whole state as versioned bytes.
-    fn export_state<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
-        let bytes = py.detach(|| self.lock().export());
-        PyBytes::new(py, &bytes)
+    fn export_state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyBytes>> {
+        let bytes = py.detach(|| self.lock().export()).map_err(to_py_err)?;
+        Ok(PyBytes::new(py, &bytes))
     }
 
     /// Replaces the whole state with exported bytes; on error nothing changes.

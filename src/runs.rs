@@ -12,7 +12,7 @@ use thiserror::Error;
 
 use crate::config::{Config, MAX_DIM};
 use crate::engine::Engine;
-use crate::error::Error;
+use crate::error::{quoted, Error};
 use crate::snapshot::{self, valid_run_name};
 
 /// Limits a host puts on the runs it keeps.
@@ -46,10 +46,10 @@ pub enum Opened {
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum RunError {
     /// No run has this name.
-    #[error("unknown run {0:?}")]
+    #[error("unknown run {}", quoted(.0))]
     UnknownRun(String),
     /// The name cannot name a run.
-    #[error("invalid run name {0:?}: use 1 to 128 ASCII letters, digits, '.', '_' or '-', not starting with '.'")]
+    #[error("invalid run name {}: use 1 to 128 ASCII letters, digits, '.', '_' or '-', not starting with '.'", quoted(.0))]
     BadName(String),
     /// The host holds as many runs as it may.
     #[error("too many runs: this host keeps at most {0}")]
@@ -64,7 +64,8 @@ pub enum RunError {
     },
     /// The run exists with another config.
     #[error(
-        "run {name:?} exists with a different config: existing {existing}; requested {requested}"
+        "run {} exists with a different config: existing {existing}; requested {requested}",
+        quoted(name)
     )]
     ConfigMismatch {
         /// The run's name.

@@ -41,13 +41,13 @@ pub fn path_of(dir: &Path, name: &str) -> PathBuf {
 }
 
 /// Encodes a run's snapshot.
-pub fn encode(name: &str, engine: &Engine) -> Vec<u8> {
-    let state = engine.export();
+pub fn encode(name: &str, engine: &Engine) -> io::Result<Vec<u8>> {
+    let state = engine.export().map_err(io::Error::other)?;
     let mut rest = Vec::with_capacity(2 + name.len() + state.len());
     rest.extend_from_slice(&(name.len() as u16).to_le_bytes());
     rest.extend_from_slice(name.as_bytes());
     rest.extend_from_slice(&state);
-    SNAPSHOT.encode(&rest)
+    Ok(SNAPSHOT.encode(&rest))
 }
 
 /// Decodes a snapshot into its run name and engine, or says what is wrong.
@@ -66,14 +66,16 @@ pub fn decode(bytes: &[u8]) -> Result<(String, Engine), String> {
     Ok((name.to_string(), engine))
 }
 
-/// Writes run `name`'s snapshot into `dir` atomically: a temporary file,
-/// synced, renamed over the old snapshot, then the folder synced.
+/// Writes run `name`'s snapshot into `dir` atomically: encoded in full
+/// first, then a temporary file, synced, renamed over the old snapshot, then
+/// the folder synced. Any failure leaves the old snapshot as it was.
 pub fn write(dir: &Path, name: &str, engine: &Engine) -> io::Result<PathBuf> {
     let path = path_of(dir, name);
     let temporary = dir.join(format!(".{name}.{EXTENSION}.tmp"));
+    let bytes = encode(name, engine)?;
     {
         let mut file = fs::File::create(&temporary)?;
-        file.write_all(&encode(name, engine))?;
+        file.write_all(&bytes)?;
         file.sync_all()?;
     }
     fs::rename(&temporary, &path)?;

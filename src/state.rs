@@ -67,9 +67,10 @@ impl Frame {
 
 impl Engine {
     /// The run's whole state as bytes that [`Engine::import`] restores.
-    pub fn export(&self) -> Vec<u8> {
-        // Serialising plain data into a Vec cannot fail.
-        STATE.encode(&rmp_serde::to_vec(self).unwrap_or_default())
+    /// Fails, never with short bytes, if the state cannot be serialised.
+    pub fn export(&self) -> Result<Vec<u8>> {
+        let payload = rmp_serde::to_vec(self).map_err(|e| Error::Encode(e.to_string()))?;
+        Ok(STATE.encode(&payload))
     }
 
     /// Restores a run from [`Engine::export`]'s bytes, checking the magic,

@@ -62,12 +62,12 @@ proptest! {
         let trim = |v: &[f64]| -> Vec<f64> { v.chunks(12).flat_map(|r| r[..dim].iter().copied()).collect() };
         let mut original = Engine::new(config(dim, ts, episode)).unwrap();
         original.observe(&trim(&before.0), Some(&before.1)).unwrap();
-        let mut restored = Engine::import(&original.export()).unwrap();
+        let mut restored = Engine::import(&original.export().unwrap()).unwrap();
         prop_assert_eq!(&restored, &original);
         let a = original.observe(&trim(&after.0), Some(&after.1)).unwrap();
         let b = restored.observe(&trim(&after.0), Some(&after.1)).unwrap();
         prop_assert_eq!(a, b);
-        prop_assert_eq!(original.export(), restored.export());
+        prop_assert_eq!(original.export().unwrap(), restored.export().unwrap());
     }
 
     /// A rejected batch changes nothing, whatever the state before.
@@ -81,7 +81,7 @@ proptest! {
     ) {
         let mut engine = Engine::new(config(4, true, episode)).unwrap();
         engine.observe(&history.0, Some(&history.1)).unwrap();
-        let before = engine.export();
+        let before = engine.export().unwrap();
         let mut rows = vec![0.5; 5 * 4];
         rows[bad_row * 4 + bad_col] = bad_value;
         let ids = [0u64; 5];
@@ -93,7 +93,7 @@ proptest! {
         prop_assert_eq!(engine.observe(&rows[..7], Some(&ids)).unwrap_err().code(), "wrong_dim");
         prop_assert_eq!(engine.observe(&[], Some(&[])).unwrap_err(), Error::EmptyBatch);
         prop_assert_eq!(engine.observe(&[1.0; 8], Some(&ids)).unwrap_err().code(), "bad_env_ids");
-        prop_assert_eq!(engine.export(), before);
+        prop_assert_eq!(engine.export().unwrap(), before);
     }
 
     /// Damaged state bytes are refused with an error, never a panic.
@@ -106,7 +106,7 @@ proptest! {
     ) {
         let mut engine = Engine::new(config(3, true, true)).unwrap();
         engine.observe(&history.0, Some(&history.1)).unwrap();
-        let bytes = engine.export();
+        let bytes = engine.export().unwrap();
         let truncated = &bytes[..cut.min(bytes.len() - 1)];
         prop_assert!(Engine::import(truncated).is_err());
         let mut flipped = bytes.clone();

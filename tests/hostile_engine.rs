@@ -49,10 +49,14 @@ fn refused_then_fine(config: Config, before: usize, rows: Vec<f64>, ids: Option<
         engine
             .observe(&ordinary_rows(before, dim), warm_ids.as_deref())
             .unwrap();
-        let state = engine.export();
+        let state = engine.export().unwrap();
         let err = engine.observe(&rows, ids.as_deref()).unwrap_err();
         assert_eq!(err.code(), "overflow", "{err}");
-        assert_eq!(engine.export(), state, "a refused batch changed the state");
+        assert_eq!(
+            engine.export().unwrap(),
+            state,
+            "a refused batch changed the state"
+        );
         let count = 3 * pending_capacity(dim);
         let ids = ids.map(|ids| vec![ids[0]; count]);
         let out = engine
@@ -104,7 +108,7 @@ fn rows_that_would_take_the_trace_past_its_limit_are_refused() {
     within_deadline(move || {
         let mut engine = Engine::new(config).unwrap();
         engine.observe(&[big, 0.0, 0.0, big], None).unwrap();
-        let state = engine.export();
+        let state = engine.export().unwrap();
         let err = engine
             .observe(&[big, 0.0, big, 0.0, big, 0.0], None)
             .unwrap_err();
@@ -113,7 +117,7 @@ fn rows_that_would_take_the_trace_past_its_limit_are_refused() {
             err.to_string().contains("row 2 would take the trace"),
             "{err}"
         );
-        assert_eq!(engine.export(), state);
+        assert_eq!(engine.export().unwrap(), state);
         let out = engine.observe(&[1e100, 1e100], None).unwrap();
         assert!(out.variance[0].is_finite() && out.variance[0] >= 0.0);
     });
@@ -122,7 +126,7 @@ fn rows_that_would_take_the_trace_past_its_limit_are_refused() {
 /// The MessagePack value of a run's state, and its payload re-framed with a
 /// correct checksum, as an attacker would.
 fn state_value(engine: &Engine) -> Value {
-    let bytes = engine.export();
+    let bytes = engine.export().unwrap();
     rmpv::decode::read_value(&mut &bytes[12..]).unwrap()
 }
 
@@ -248,7 +252,7 @@ fn the_row_counter_never_wraps() {
     let mut value = state_value(&engine);
     value.items()[5] = Value::from(u64::MAX);
     let mut engine = Engine::import(&framed(&value)).unwrap();
-    let state = engine.export();
+    let state = engine.export().unwrap();
     let err = engine.observe(&[0.5, 0.5], None).unwrap_err();
     assert_eq!(
         err,
@@ -256,7 +260,7 @@ fn the_row_counter_never_wraps() {
             reason: "the run's row counter would pass 2^64".into()
         }
     );
-    assert_eq!(engine.export(), state);
+    assert_eq!(engine.export().unwrap(), state);
 }
 
 #[test]

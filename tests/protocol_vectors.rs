@@ -190,7 +190,7 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             "creates run \"copy\" from the state of a d = 2 run that saw [1, 2]",
             Request {
                 run: Some("copy".into()),
-                state: Some(ByteBuf::from(exported.export())),
+                state: Some(ByteBuf::from(exported.export().unwrap())),
                 ..request("c1", 9, "import_state")
             },
         ),
@@ -250,7 +250,7 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     ];
     let mut out: Vec<(&str, &str, Vec<u8>)> = steps
         .into_iter()
-        .map(|(name, description, request)| (name, description, encode(&request)))
+        .map(|(name, description, request)| (name, description, encode(&request).unwrap()))
         .collect();
     out.push((
         "not-msgpack",
@@ -337,11 +337,11 @@ fn vectors_match_the_encoders_decoders_and_service() {
         match vector.kind {
             "request" if vector.name != "not-msgpack.request" => {
                 let typed: Request = decode(&bytes).expect("decodes");
-                assert_eq!(encode(&typed), bytes, "{}", vector.name);
+                assert_eq!(encode(&typed).unwrap(), bytes, "{}", vector.name);
             }
             "reply" => {
                 let typed: Reply = decode(&bytes).expect("decodes");
-                assert_eq!(encode(&typed), bytes, "{}", vector.name);
+                assert_eq!(encode(&typed).unwrap(), bytes, "{}", vector.name);
             }
             _ => {}
         }

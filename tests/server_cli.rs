@@ -67,7 +67,7 @@ fn answers_a_ping_over_tcp_and_stops_on_sigterm() {
         env_ids: None,
         state: None,
     };
-    socket.send(encode(&ping), 0).unwrap();
+    socket.send(encode(&ping).unwrap(), 0).unwrap();
     let reply: Reply = decode(&socket.recv_bytes(0).unwrap()).unwrap();
     assert!(reply.ok);
     assert_eq!(reply.seq, Some(1));

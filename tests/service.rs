@@ -29,7 +29,7 @@ fn service_with_a_run(settings: Settings) -> Service {
         })),
         ..request(1, "open")
     };
-    let reply: Reply = decode(&service.handle(&encode(&open))).unwrap();
+    let reply: Reply = decode(&service.handle(&encode(&open).unwrap())).unwrap();
     assert!(reply.ok, "{reply:?}");
     service
 }
@@ -40,10 +40,11 @@ fn observe(seq: u64, rows: &[f64], ids: Vec<u64>) -> Vec<u8> {
         env_ids: Some(ids),
         ..request(seq, "observe")
     })
+    .unwrap()
 }
 
 fn state(service: &Service) -> Vec<u8> {
-    service.runs().get("r").unwrap().export()
+    service.runs().get("r").unwrap().export().unwrap()
 }
 
 proptest! {
@@ -111,7 +112,74 @@ fn episode_envs_are_limited_per_run() {
         env_ids: Some(vec![0]),
         ..request(4, "end_episodes")
     };
-    service.handle(&encode(&end));
+    service.handle(&encode(&end).unwrap());
     let now_ok: Reply = decode(&service.handle(&observe(5, &[1.0; 3], vec![7]))).unwrap();
     assert!(now_ok.ok);
+}
+
+fn open_run(service: &mut Service, seq: u64, name: &str, dim: usize) -> Reply {
+    let open = Request {
+        run: Some(name.into()),
+        config: Some(WireConfig::from_config(&Config::new(dim))),
+        ..request(seq, "open")
+    };
+    decode(&service.handle(&encode(&open).unwrap())).unwrap()
+}
+
+#[test]
+fn runs_past_the_memory_budget_are_refused_and_change_nothing() {
+    let one = litee::Engine::bytes_with(&Config::new(64), 1);
+    let mut service = Service::new(Settings {
+        max_memory: 2 * one + one / 2,
+        ..Settings::default()
+    })
+    .unwrap();
+    assert!(open_run(&mut service, 1, "a", 64).ok);
+    assert!(open_run(&mut service, 2, "b", 64).ok);
+    let refused = open_run(&mut service, 3, "c", 64).error.unwrap();
+    assert_eq!(refused.code, "out_of_memory");
+    assert!(
+        refused.message.contains(&format!("needs {one} bytes")),
+        "{}",
+        refused.message
+    );
+    assert_eq!(service.runs().len(), 2);
+    assert!(service.memory_used() <= 2 * one + one / 2);
+}
+
+#[test]
+fn a_snapshot_the_budget_has_no_room_for_leaves_the_good_file() {
+    let dir = std::env::temp_dir().join(format!("litee-budget-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let one = litee::Engine::bytes_with(&Config::new(32), 1);
+    let settings = Settings {
+        data_dir: Some(dir.clone()),
+        max_memory: 5 * one,
+        ..Settings::default()
+    };
+    let mut service = Service::new(settings).unwrap();
+    assert!(open_run(&mut service, 1, "r", 32).ok);
+    let snapshot: Reply =
+        decode(&service.handle(&encode(&request(2, "snapshot")).unwrap())).unwrap();
+    assert!(snapshot.ok, "{snapshot:?}");
+    let file = dir.join("r.litee");
+    let good = std::fs::read(&file).unwrap();
+    // A second run leaves too little room to encode the first one again.
+    assert!(open_run(&mut service, 3, "s", 32).ok);
+    let rows = Request {
+        embeddings: Some(Embeddings::from_f64(&[0.5; 32], 32)),
+        ..request(4, "observe")
+    };
+    assert!(
+        decode::<Reply>(&service.handle(&encode(&rows).unwrap()))
+            .unwrap()
+            .ok
+    );
+    let refused: Reply =
+        decode(&service.handle(&encode(&request(5, "snapshot")).unwrap())).unwrap();
+    let error = refused.error.unwrap();
+    assert_eq!(error.code, "snapshot_failed");
+    assert!(error.message.contains("needs"), "{}", error.message);
+    assert_eq!(std::fs::read(&file).unwrap(), good);
+    std::fs::remove_dir_all(dir).unwrap();
 }

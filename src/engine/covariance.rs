@@ -110,6 +110,14 @@ pub fn pending_capacity(dim: usize) -> usize {
     dim.div_ceil(2).next_multiple_of(16).clamp(16, 256)
 }
 
+/// The most bytes one design matrix of length `dim` holds at any moment:
+/// the anchor, its factor and the new factor while re-anchoring (three
+/// `d×d`), the pending rows and their solved rows (`d×capacity` each) and `S`.
+pub fn matrix_bytes(dim: usize) -> u64 {
+    let (d, k) = (dim as u64, pending_capacity(dim) as u64);
+    8 * (3 * d * d + 2 * d * k + k * k)
+}
+
 /// `b` of each row against `A = λI`, exactly as a fresh [`Covariance`]
 /// computes it, without making one.
 pub fn prior_variances(rows: &[f64], dim: usize, ridge: f64) -> Vec<f64> {

@@ -14,14 +14,17 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 pub use covariance::{
-    pending_capacity, prior_trace, prior_variances, squared_norm, Covariance, CANCELLATION_GUARD,
-    MAX_NORM_OVER_RIDGE, MAX_TRACE,
+    matrix_bytes, pending_capacity, prior_trace, prior_variances, squared_norm, Covariance,
+    CANCELLATION_GUARD, MAX_NORM_OVER_RIDGE, MAX_TRACE,
 };
 pub use moments::RunningMoments;
 pub use stream::NormalStream;
 
 use crate::config::{Config, Form, Mode, Normalize, Scope};
 use crate::error::{Error, Result};
+
+/// Bytes a run holds besides its matrices (config, moments, streams), rounded up.
+const RUN_BYTES: u64 = 1024;
 
 /// Stream numbers of the run's two normal streams.
 const OBSERVE_STREAM: u64 = 0;
@@ -53,6 +56,8 @@ pub struct Stats {
     pub last_max_bonus: f64,
     /// Mean reward delta of the last observed batch (0 before any).
     pub last_mean_reward: f64,
+    /// The most bytes the run's state holds (see [`Engine::bytes`]).
+    pub bytes: u64,
 }
 
 /// The design matrices of a run.
@@ -188,14 +193,31 @@ impl Engine {
         }
     }
 
+    /// The most bytes a run of `config` holds with `matrices` live
+    /// matrices, re-anchoring included: what a host counts against its
+    /// memory budget before it lets a run grow.
+    pub fn bytes_with(config: &Config, matrices: usize) -> u64 {
+        RUN_BYTES + matrices as u64 * matrix_bytes(config.dim)
+    }
+
+    /// The most bytes this run's state holds now.
+    pub fn bytes(&self) -> u64 {
+        Self::bytes_with(&self.config, self.matrix_count())
+    }
+
+    fn matrix_count(&self) -> usize {
+        match &self.matrices {
+            Matrices::Run(_) => 1,
+            Matrices::Episode(envs) => envs.len(),
+        }
+    }
+
     /// Rows seen, live matrices and the last batch's bonus figures.
     pub fn stats(&self) -> Stats {
         Stats {
             rows: self.rows,
-            matrices: match &self.matrices {
-                Matrices::Run(_) => 1,
-                Matrices::Episode(envs) => envs.len(),
-            },
+            matrices: self.matrix_count(),
+            bytes: self.bytes(),
             bonus_std: self.moments.std(),
             last_mean_bonus: self.last.mean_bonus,
             last_max_bonus: self.last.max_bonus,

@@ -48,6 +48,13 @@ pub struct Args {
     #[arg(long, value_name = "BYTES", default_value_t = Settings::default().max_message_bytes)]
     pub max_message_bytes: usize,
 
+    /// Most bytes the runs and the replay cache may hold; a request that
+    /// would need more is refused with out_of_memory and changes nothing.
+    /// Default: half the memory this process may use (the machine's, or
+    /// less where a cgroup or an address-space limit says so).
+    #[arg(long, value_name = "BYTES")]
+    pub max_memory: Option<u64>,
+
     /// Most env ids mid-episode in one episode-scope run.
     #[arg(long, value_name = "N", default_value_t = Settings::default().max_envs)]
     pub max_envs: usize,
@@ -82,6 +89,7 @@ impl Args {
             max_batch: self.max_batch,
             max_message_bytes: self.max_message_bytes,
             max_envs: self.max_envs,
+            max_memory: self.max_memory.unwrap_or_else(default_memory_budget),
             data_dir: self.data_dir.clone(),
             snapshot_every: every,
             ..Settings::default()
@@ -90,6 +98,33 @@ impl Args {
 }
 
 /// One `--snapshot-every` value.
+/// Half of the memory this process may use: the least of the machine's
+/// memory, the cgroup's limit and the address-space limit, each where it is
+/// known (unlimited where none is).
+pub fn default_memory_budget() -> u64 {
+    let read = |path: &str| std::fs::read_to_string(path).unwrap_or_default();
+    let machine = read("/proc/meminfo")
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))
+        .and_then(|kib| kib.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map(|kib| kib * 1024);
+    let cgroup = [
+        "/sys/fs/cgroup/memory.max",
+        "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+    ]
+    .iter()
+    .find_map(|path| read(path).trim().parse::<u64>().ok());
+    let address_space = read("/proc/self/limits")
+        .lines()
+        .find_map(|l| l.strip_prefix("Max address space"))
+        .and_then(|rest| rest.split_whitespace().next()?.parse::<u64>().ok());
+    [machine, cgroup, address_space]
+        .into_iter()
+        .flatten()
+        .min()
+        .map_or(u64::MAX, |bytes| bytes / 2)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Every {
     /// A time between snapshots.

@@ -104,6 +104,7 @@ fn serve(args: &Args) -> Result<(), String> {
     info!(
         version = env!("CARGO_PKG_VERSION"),
         runs = service.runs().len(),
+        max_memory = settings.max_memory,
         "ready"
     );
 

@@ -13,12 +13,37 @@ use std::time::{Duration, Instant};
 use serde_bytes::ByteBuf;
 use tracing::{debug, error, info, warn};
 
+use crate::config::Scope;
 use crate::engine::Engine;
+use crate::error::quoted;
 use crate::runs::{Limits, Opened, RunError, Runs};
 use crate::snapshot;
 use protocol::{
-    decode, encode, f64_bytes, Header, Op, Reply, Request, RunInfo, WireConfig, PROTOCOL_VERSION,
+    decode, encode, f64_bytes, Header, Op, Reply, Request, RunInfo, WireConfig, WireMemory,
+    PROTOCOL_VERSION,
 };
+
+/// The most a request grows when decoded: a one-byte MessagePack integer
+/// becomes an eight-byte `u64`.
+const DECODE_GROWTH: u64 = 8;
+
+/// Copies of a run's state alive at once while it is encoded (the
+/// MessagePack payload, its frame, the reply or snapshot around it) or
+/// checked on import.
+const STATE_COPIES: u64 = 3;
+
+/// What is sent when a reply cannot be encoded: the error reply
+/// `{v: 1, seq: nil, ok: false, error: {code: "encode_failed", message:
+/// "reply not encoded"}}`, encoded once by hand (a test checks it).
+const ENCODE_FAILED: &[u8] = b"\x84\xa1v\x01\xa3seq\xc0\xa2ok\xc2\xa5error\x82\xa4code\xadencode_failed\xa7message\xb1reply not encoded";
+
+/// A reply's bytes, or [`ENCODE_FAILED`] should encoding fail.
+fn encode_reply(reply: &Reply) -> Vec<u8> {
+    encode(reply).unwrap_or_else(|e| {
+        error!(error = %e, "reply not encoded");
+        ENCODE_FAILED.to_vec()
+    })
+}
 use replay::{Lookup, ReplayCache};
 
 /// When runs are snapshotted besides on request and at shutdown.
@@ -43,6 +68,9 @@ pub struct Settings {
     pub max_envs: usize,
     /// Clients whose latest reply is kept for retries.
     pub max_clients: usize,
+    /// Most bytes the runs and the replay cache may hold, counted before
+    /// anything is allocated.
+    pub max_memory: u64,
     /// Where snapshots are written and restored from; none: no persistence.
     pub data_dir: Option<PathBuf>,
     /// Periodic snapshots.
@@ -57,6 +85,7 @@ impl Default for Settings {
             max_message_bytes: 256 << 20,
             max_envs: 4096,
             max_clients: 65_536,
+            max_memory: u64::MAX,
             data_dir: None,
             snapshot_every: SnapshotEvery::default(),
         }
@@ -155,7 +184,7 @@ impl Service {
     pub fn handle(&mut self, body: &[u8]) -> Vec<u8> {
         let header: Result<Header, String> = decode(body);
         let seq = header.as_ref().ok().and_then(|h| h.seq);
-        let refuse = |r: Refusal| encode(&Reply::error(seq, r.code, r.message));
+        let refuse = |r: Refusal| encode_reply(&Reply::error(seq, r.code, r.message));
         if body.len() > self.settings.max_message_bytes {
             return refuse(Refusal::new(
                 "message_too_large",
@@ -172,7 +201,7 @@ impl Service {
         };
         match self.replies.lookup(&client, seq) {
             Lookup::Replay(reply) => {
-                debug!(client = %client, seq, "retry answered with its first reply");
+                debug!(client = %quoted(&client), seq, "retry answered with its first reply");
                 return reply.to_vec();
             }
             Lookup::Stale(latest) => {
@@ -184,6 +213,10 @@ impl Service {
                 ))
             }
             Lookup::New => {}
+        }
+        let decoding = DECODE_GROWTH * body.len() as u64;
+        if let Err(r) = self.reserve(decoding, "decoding this request") {
+            return refuse(r);
         }
         let request: Request = match decode(body) {
             Ok(request) => request,
@@ -198,13 +231,17 @@ impl Service {
             let known: Vec<&str> = Op::ALL.iter().map(|(name, _)| *name).collect();
             return refuse(Refusal::new(
                 "unknown_op",
-                format!("unknown op {:?}; known: {}", request.op, known.join(", ")),
+                format!(
+                    "unknown op {}; known: {}",
+                    quoted(&request.op),
+                    known.join(", ")
+                ),
             ));
         };
         let reply = match self.apply(op, &request) {
-            Ok(reply) => encode(&reply),
+            Ok(reply) => encode_reply(&reply),
             Err(r) => {
-                debug!(client = %client, seq, op = %request.op, code = r.code, "refused");
+                debug!(client = %quoted(&client), seq, op = %request.op, code = r.code, "refused");
                 refuse(r)
             }
         };
@@ -220,89 +257,8 @@ impl Service {
             Op::Ping => {
                 reply.server = Some(format!("litee-server {}", env!("CARGO_PKG_VERSION")));
             }
-            Op::Open => {
-                let name = run_name(request)?;
-                // Without a config, `open` only attaches to an existing run.
-                let opened = match &request.config {
-                    Some(config) => self.runs.open(name, config.to_config()?)?,
-                    None => self.runs.get(name).map(|_| Opened::Attached)?,
-                };
-                if opened == Opened::Created {
-                    info!(run = %name, dim = self.runs.get(name)?.config().dim, "run created");
-                    self.meta.insert(
-                        name.to_string(),
-                        RunMeta {
-                            dirty: true,
-                            ..RunMeta::default()
-                        },
-                    );
-                }
-                let engine = self.runs.get(name)?;
-                reply.opened = Some(
-                    match opened {
-                        Opened::Created => "created",
-                        Opened::Attached => "attached",
-                    }
-                    .into(),
-                );
-                reply.config = Some(WireConfig::from_config(engine.config()));
-                reply.rows = Some(engine.stats().rows);
-            }
-            Op::Observe | Op::Query => {
-                let name = run_name(request)?;
-                let (count, dim, rows) = field(&request.embeddings, "embeddings")?
-                    .to_f64()
-                    .map_err(|e| Refusal::new("bad_embeddings", e))?;
-                if count > self.settings.max_batch {
-                    return Err(Refusal::new(
-                        "batch_too_large",
-                        format!(
-                            "batch of {count} rows is over this server's limit of {}",
-                            self.settings.max_batch
-                        ),
-                    ));
-                }
-                let ids = request.env_ids.as_deref();
-                let max_envs = self.settings.max_envs;
-                let engine = self.runs.get_mut(name)?;
-                let expected = engine.config().dim;
-                if dim != expected {
-                    return Err(crate::Error::WrongDim { expected, got: dim }.into());
-                }
-                if op == Op::Observe {
-                    let live = ids.map_or(0, |ids| engine.matrices_after(ids));
-                    if live > max_envs {
-                        return Err(Refusal::new(
-                            "too_many_envs",
-                            format!("this batch would keep {live} env ids mid-episode; this server allows {max_envs} per run (end episodes to free them)"),
-                        ));
-                    }
-                }
-                let out = if op == Op::Observe {
-                    engine.observe(&rows, ids)?
-                } else {
-                    engine.query(&rows, ids)?
-                };
-                let total = engine.stats().rows;
-                reply.variance = Some(ByteBuf::from(f64_bytes(&out.variance)));
-                reply.bonus = Some(ByteBuf::from(f64_bytes(&out.bonus)));
-                reply.reward = Some(ByteBuf::from(f64_bytes(&out.reward)));
-                reply.rows = Some(total);
-                let meta = self.meta.entry(name.to_string()).or_default();
-                meta.dirty = true;
-                if op == Op::Observe {
-                    meta.batches += 1;
-                    let due = self
-                        .settings
-                        .snapshot_every
-                        .rows
-                        .is_some_and(|every| total - meta.rows_at_snapshot >= every);
-                    if due && self.settings.data_dir.is_some() {
-                        // A failed snapshot is logged; the batch itself was applied.
-                        let _ = self.save(name);
-                    }
-                }
-            }
+            Op::Open => self.open(request, &mut reply)?,
+            Op::Observe | Op::Query => self.bonuses(op, request, &mut reply)?,
             Op::EndEpisodes => {
                 let name = run_name(request)?;
                 let ids = field(&request.env_ids, "env_ids")?;
@@ -314,64 +270,16 @@ impl Service {
             Op::Stats => {
                 let engine = self.runs.get(run_name(request)?)?;
                 reply.stats = Some(engine.stats().into());
+                reply.memory = Some(self.memory());
             }
-            Op::Snapshot => {
-                if self.settings.data_dir.is_none() {
-                    return Err(Refusal::new(
-                        "no_data_dir",
-                        "this server keeps no snapshots: start it with --data-dir",
-                    ));
-                }
-                let names: Vec<String> = match &request.run {
-                    Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
-                    None => self.runs.names().map(String::from).collect(),
-                };
-                for name in &names {
-                    self.save(name).map_err(|e| {
-                        Refusal::new("snapshot_failed", format!("snapshot of run {name:?}: {e}"))
-                    })?;
-                }
-                reply.saved = Some(names.len() as u64);
-            }
+            Op::Snapshot => self.snapshot(request, &mut reply)?,
             Op::ExportState => {
                 let engine = self.runs.get(run_name(request)?)?;
-                reply.state = Some(ByteBuf::from(engine.export()));
+                self.reserve(STATE_COPIES * engine.bytes(), "exporting this run")?;
+                reply.state = Some(ByteBuf::from(engine.export()?));
             }
-            Op::ImportState => {
-                let name = run_name(request)?;
-                let engine = Engine::import(field(&request.state, "state")?.as_slice())?;
-                let limit = self.settings.limits.max_dim;
-                if engine.config().dim > limit {
-                    return Err(RunError::DimTooLarge {
-                        dim: engine.config().dim,
-                        limit,
-                    }
-                    .into());
-                }
-                reply.config = Some(WireConfig::from_config(engine.config()));
-                reply.rows = Some(engine.stats().rows);
-                self.runs.insert(name, engine)?;
-                info!(run = %name, rows = reply.rows, "state imported");
-                let meta = self.meta.entry(name.to_string()).or_default();
-                meta.dirty = true;
-                meta.rows_at_snapshot = 0;
-            }
-            Op::Close => {
-                let name = run_name(request)?;
-                let engine = self.runs.close(name)?;
-                self.meta.remove(name);
-                reply.rows = Some(engine.stats().rows);
-                if let Some(dir) = &self.settings.data_dir {
-                    match std::fs::remove_file(snapshot::path_of(dir, name)) {
-                        Ok(()) => {}
-                        Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-                        Err(e) => {
-                            warn!(run = %name, error = %e, "closed run's snapshot not removed")
-                        }
-                    }
-                }
-                info!(run = %name, "run closed");
-            }
+            Op::ImportState => self.import_state(request, &mut reply)?,
+            Op::Close => self.close(request, &mut reply)?,
             Op::ListRuns => {
                 let runs = self
                     .runs
@@ -383,21 +291,252 @@ impl Service {
                             config: WireConfig::from_config(engine.config()),
                             rows: engine.stats().rows,
                             batches: self.meta.get(name).map_or(0, |m| m.batches),
+                            bytes: engine.bytes(),
                         })
                     })
                     .collect();
                 reply.runs = Some(runs);
+                reply.memory = Some(self.memory());
             }
         }
         Ok(reply)
     }
 
-    /// Snapshots run `name` if a data folder is set.
+    fn open(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+        let name = run_name(request)?;
+        // Without a config, `open` only attaches to an existing run.
+        let opened = match &request.config {
+            Some(config) => {
+                let config = config.to_config()?;
+                if self.runs.get(name).is_err() {
+                    let matrices = usize::from(config.scope == Scope::Run);
+                    let need = Engine::bytes_with(&config, matrices);
+                    self.reserve(need, format!("a run of dim {}", config.dim))?;
+                }
+                self.runs.open(name, config)?
+            }
+            None => self.runs.get(name).map(|_| Opened::Attached)?,
+        };
+        let engine = self.runs.get(name)?;
+        if opened == Opened::Created {
+            info!(run = %name, dim = engine.config().dim, "run created");
+            self.meta.insert(
+                name.to_string(),
+                RunMeta {
+                    dirty: true,
+                    ..RunMeta::default()
+                },
+            );
+        }
+        reply.opened = Some(
+            match opened {
+                Opened::Created => "created",
+                Opened::Attached => "attached",
+            }
+            .into(),
+        );
+        reply.config = Some(WireConfig::from_config(engine.config()));
+        reply.rows = Some(engine.stats().rows);
+        Ok(())
+    }
+
+    /// `observe` and `query`: a batch's bonuses.
+    fn bonuses(&mut self, op: Op, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+        let name = run_name(request)?;
+        let embeddings = field(&request.embeddings, "embeddings")?;
+        let (count, dim) = embeddings
+            .shape_checked()
+            .map_err(|e| Refusal::new("bad_embeddings", e))?;
+        if count > self.settings.max_batch {
+            return Err(Refusal::new(
+                "batch_too_large",
+                format!(
+                    "batch of {count} rows is over this server's limit of {}",
+                    self.settings.max_batch
+                ),
+            ));
+        }
+        let ids = request.env_ids.as_deref();
+        let engine = self.runs.get(name)?;
+        let config = engine.config().clone();
+        if dim != config.dim {
+            return Err(crate::Error::WrongDim {
+                expected: config.dim,
+                got: dim,
+            }
+            .into());
+        }
+        let (live, now) = match ids {
+            Some(ids) if op == Op::Observe => (engine.matrices_after(ids), engine.stats().matrices),
+            _ => (0, 0),
+        };
+        if live > self.settings.max_envs {
+            return Err(Refusal::new(
+                "too_many_envs",
+                format!("this batch would keep {live} env ids mid-episode; this server allows {} per run (end episodes to free them)", self.settings.max_envs),
+            ));
+        }
+        // The rows as f64 and a gathered copy, three per-row results with
+        // their reply copies, new episode matrices, and a re-anchoring's factor.
+        let (rows_bytes, results) = (8 * (count * dim) as u64, 8 * count as u64);
+        let mut need = 2 * rows_bytes + 9 * results;
+        if op == Op::Observe {
+            need += Engine::bytes_with(&config, live.saturating_sub(now))
+                - Engine::bytes_with(&config, 0)
+                + 8 * (dim * dim) as u64;
+        }
+        self.reserve(need, format!("a batch of {count} rows"))?;
+        let (_, _, rows) = embeddings
+            .to_f64()
+            .map_err(|e| Refusal::new("bad_embeddings", e))?;
+        let engine = self.runs.get_mut(name)?;
+        let out = if op == Op::Observe {
+            engine.observe(&rows, ids)?
+        } else {
+            engine.query(&rows, ids)?
+        };
+        let total = engine.stats().rows;
+        reply.variance = Some(ByteBuf::from(f64_bytes(&out.variance)));
+        reply.bonus = Some(ByteBuf::from(f64_bytes(&out.bonus)));
+        reply.reward = Some(ByteBuf::from(f64_bytes(&out.reward)));
+        reply.rows = Some(total);
+        let meta = self.meta.entry(name.to_string()).or_default();
+        meta.dirty = true;
+        if op == Op::Observe {
+            meta.batches += 1;
+            let due = self
+                .settings
+                .snapshot_every
+                .rows
+                .is_some_and(|every| total - meta.rows_at_snapshot >= every);
+            if due && self.settings.data_dir.is_some() {
+                // A failed snapshot is logged; the batch itself was applied.
+                let _ = self.save(name);
+            }
+        }
+        Ok(())
+    }
+
+    fn snapshot(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+        if self.settings.data_dir.is_none() {
+            return Err(Refusal::new(
+                "no_data_dir",
+                "this server keeps no snapshots: start it with --data-dir",
+            ));
+        }
+        let names: Vec<String> = match &request.run {
+            Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
+            None => self.runs.names().map(String::from).collect(),
+        };
+        for name in &names {
+            self.save(name).map_err(|e| {
+                Refusal::new(
+                    "snapshot_failed",
+                    format!("snapshot of run {}: {e}", quoted(name)),
+                )
+            })?;
+        }
+        reply.saved = Some(names.len() as u64);
+        Ok(())
+    }
+
+    fn import_state(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+        let name = run_name(request)?;
+        let state = field(&request.state, "state")?;
+        // The decoded engine and the copies its checks make.
+        self.reserve(STATE_COPIES * state.len() as u64, "importing this state")?;
+        let engine = Engine::import(state.as_slice())?;
+        let limit = self.settings.limits.max_dim;
+        let (dim, matrices) = (engine.config().dim, engine.stats().matrices);
+        if dim > limit {
+            return Err(RunError::DimTooLarge { dim, limit }.into());
+        }
+        if engine.config().scope == Scope::Episode && matrices > self.settings.max_envs {
+            return Err(Refusal::new(
+                "too_many_envs",
+                format!(
+                    "this state keeps {matrices} env ids mid-episode; this server allows {} per run",
+                    self.settings.max_envs
+                ),
+            ));
+        }
+        let replaced = self.runs.get(name).map_or(0, Engine::bytes);
+        let grows = engine.bytes().saturating_sub(replaced);
+        self.reserve(grows, "the imported run")?;
+        reply.config = Some(WireConfig::from_config(engine.config()));
+        reply.rows = Some(engine.stats().rows);
+        self.runs.insert(name, engine)?;
+        info!(run = %name, rows = reply.rows, "state imported");
+        let meta = self.meta.entry(name.to_string()).or_default();
+        meta.dirty = true;
+        meta.rows_at_snapshot = 0;
+        Ok(())
+    }
+
+    fn close(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+        let name = run_name(request)?;
+        let engine = self.runs.close(name)?;
+        self.meta.remove(name);
+        reply.rows = Some(engine.stats().rows);
+        if let Some(dir) = &self.settings.data_dir {
+            match std::fs::remove_file(snapshot::path_of(dir, name)) {
+                Ok(()) => {}
+                Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+                Err(e) => {
+                    warn!(run = %name, error = %e, "closed run's snapshot not removed")
+                }
+            }
+        }
+        info!(run = %name, "run closed");
+        Ok(())
+    }
+
+    /// Bytes held now: every run's state and the replay cache.
+    pub fn memory_used(&self) -> u64 {
+        let runs: u64 = self
+            .runs
+            .names()
+            .filter_map(|name| self.runs.get(name).ok())
+            .map(Engine::bytes)
+            .sum();
+        runs + self.replies.bytes()
+    }
+
+    fn memory(&self) -> WireMemory {
+        WireMemory {
+            used: self.memory_used(),
+            budget: self.settings.max_memory,
+        }
+    }
+
+    /// Refuses, before anything is allocated, what would take the bytes held
+    /// past the memory budget.
+    fn reserve(&self, need: u64, what: impl std::fmt::Display) -> Result<(), Refusal> {
+        let budget = self.settings.max_memory;
+        let free = budget.saturating_sub(self.memory_used());
+        if need <= free {
+            return Ok(());
+        }
+        Err(Refusal::new(
+            "out_of_memory",
+            format!(
+                "{what} needs {need} bytes; {free} of this server's {budget}-byte memory budget are free (--max-memory)"
+            ),
+        ))
+    }
+
+    /// Snapshots run `name` if a data folder is set and the memory budget
+    /// has room for its encoding.
     fn save(&mut self, name: &str) -> io::Result<()> {
+        if self.settings.data_dir.is_none() {
+            return Ok(());
+        }
+        let engine = self.runs.get(name).map_err(io::Error::other)?;
+        self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
+            .map_err(|r| io::Error::other(r.message))?;
         let Some(dir) = &self.settings.data_dir else {
             return Ok(());
         };
-        let engine = self.runs.get(name).map_err(io::Error::other)?;
         let rows = engine.stats().rows;
         match snapshot::write(dir, name, engine) {
             Ok(path) => {
@@ -493,4 +632,15 @@ fn field<'a, T>(value: &'a Option<T>, name: &str) -> Result<&'a T, Refusal> {
     value
         .as_ref()
         .ok_or_else(|| Refusal::new("bad_request", format!("missing field `{name}`")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_hand_encoded_fallback_is_the_error_reply_it_names() {
+        let reply = Reply::error(None, "encode_failed", "reply not encoded".into());
+        assert_eq!(encode(&reply).unwrap(), ENCODE_FAILED);
+    }
 }

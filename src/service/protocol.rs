@@ -221,9 +221,33 @@ impl Embeddings {
         }
     }
 
+    /// The row count and row length, checked against the data's length and
+    /// dtype without reading the values.
+    pub fn shape_checked(&self) -> Result<(usize, usize), String> {
+        self.layout().map(|(rows, dim, _)| (rows, dim))
+    }
+
     /// The values as `f64` with the row count and row length, or why they
     /// cannot be read.
     pub fn to_f64(&self) -> Result<(usize, usize, Vec<f64>), String> {
+        let (rows, dim, width) = self.layout()?;
+        let values = if width == 4 {
+            self.data
+                .chunks_exact(4)
+                .map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]])))
+                .collect()
+        } else {
+            self.data
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                .collect()
+        };
+        Ok((rows, dim, values))
+    }
+
+    /// Rows, row length and bytes per value, once the shape, dtype and data
+    /// length agree.
+    fn layout(&self) -> Result<(usize, usize, usize), String> {
         let [rows, dim] = self.shape[..] else {
             return Err(format!(
                 "shape must be [B, d], got {} entries",
@@ -247,18 +271,7 @@ impl Embeddings {
                 self.data.len()
             ));
         }
-        let values = if width == 4 {
-            self.data
-                .chunks_exact(4)
-                .map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]])))
-                .collect()
-        } else {
-            self.data
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-                .collect()
-        };
-        Ok((rows as usize, dim as usize, values))
+        Ok((rows as usize, dim as usize, width as usize))
     }
 }
 
@@ -313,6 +326,18 @@ pub struct Reply {
     /// `list_runs`: every run, by name.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub runs: Option<Vec<RunInfo>>,
+    /// `stats`, `list_runs`: the server's memory budget and what it holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory: Option<WireMemory>,
+}
+
+/// The server's memory budget on the wire.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WireMemory {
+    /// Bytes the runs and the replay cache hold.
+    pub used: u64,
+    /// `--max-memory`.
+    pub budget: u64,
 }
 
 impl Reply {
@@ -365,6 +390,8 @@ pub struct WireStats {
     pub last_max_bonus: f64,
     /// Mean reward delta of the last batch.
     pub last_mean_reward: f64,
+    /// The most bytes the run's state holds.
+    pub bytes: u64,
 }
 
 impl From<Stats> for WireStats {
@@ -376,6 +403,7 @@ impl From<Stats> for WireStats {
             last_mean_bonus: s.last_mean_bonus,
             last_max_bonus: s.last_max_bonus,
             last_mean_reward: s.last_mean_reward,
+            bytes: s.bytes,
         }
     }
 }
@@ -391,12 +419,13 @@ pub struct RunInfo {
     pub rows: u64,
     /// `observe` requests this server process has applied to it.
     pub batches: u64,
+    /// The most bytes its state holds.
+    pub bytes: u64,
 }
 
 /// Encodes a message as the protocol writes it: a MessagePack map.
-pub fn encode<T: Serialize>(message: &T) -> Vec<u8> {
-    // Serialising these plain structs into a Vec cannot fail.
-    rmp_serde::to_vec_named(message).unwrap_or_default()
+pub fn encode<T: Serialize>(message: &T) -> Result<Vec<u8>, String> {
+    rmp_serde::to_vec_named(message).map_err(|e| e.to_string())
 }
 
 /// Decodes a MessagePack message.

@@ -28,6 +28,7 @@ pub struct ReplayCache {
     entries: HashMap<String, Entry>,
     capacity: usize,
     clock: u64,
+    bytes: u64,
 }
 
 impl ReplayCache {
@@ -37,7 +38,13 @@ impl ReplayCache {
             entries: HashMap::new(),
             capacity: capacity.max(1),
             clock: 0,
+            bytes: 0,
         }
+    }
+
+    /// Bytes the kept replies and client ids hold.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
     }
 
     /// Looks up request `seq` of `client`.
@@ -63,9 +70,11 @@ impl ReplayCache {
                 .min_by_key(|(_, e)| e.last_used)
                 .map(|(name, _)| name.clone());
             if let Some(name) = oldest {
-                self.entries.remove(&name);
+                self.forget(&name);
             }
         }
+        self.forget(client);
+        self.bytes += entry_bytes(client, &reply);
         self.entries.insert(
             client.to_string(),
             Entry {
@@ -75,6 +84,17 @@ impl ReplayCache {
             },
         );
     }
+
+    fn forget(&mut self, client: &str) {
+        if let Some(entry) = self.entries.remove(client) {
+            self.bytes -= entry_bytes(client, &entry.reply);
+        }
+    }
+}
+
+/// What one entry holds: its reply, its client id and their book-keeping.
+fn entry_bytes(client: &str, reply: &[u8]) -> u64 {
+    (reply.len() + client.len() + 64) as u64
 }
 
 #[cfg(test)]

@@ -1,0 +1,114 @@
+"""A real litee-server against clients that try to take it down.
+
+Each test reproduces a finding of the hostile-client audit: against the code
+before its fix the server aborted or grew without bound. The servers run
+under a 3 GB address-space limit (`prlimit --as`), as in the audit, so a
+failure here is the server's abort, never the host's memory.
+"""
+
+import itertools
+import signal
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+import litee
+from litee._client import encode_embeddings, encode_request
+
+from sidecar import BINARY, Server
+
+ADDRESS_SPACE = 3_000_000_000
+SEQ = itertools.count(1)
+
+
+def limited_server(tmp_path, *args):
+    command = ["prlimit", f"--as={ADDRESS_SPACE}", str(BINARY)]
+    return Server("--bind", f"ipc://{tmp_path}/litee.sock", *args, command=command)
+
+
+def raw(address, op, **fields):
+    socket = zmq.Context.instance().socket(zmq.DEALER)
+    socket.connect(address)
+    socket.send(encode_request("hostile", next(SEQ), op, **fields))
+    assert socket.poll(30_000), "no reply: the server is down or stuck"
+    reply = socket.recv()
+    socket.close(0)
+    return reply
+
+
+def alive(server):
+    assert msgpack.unpackb(raw(server.address, "ping"))["ok"]
+    assert server.process.poll() is None
+
+
+def test_runs_past_the_memory_budget_are_refused_not_an_abort(tmp_path):
+    # Three opens of dim 8192 (1.1 GB each) aborted the server.
+    with limited_server(tmp_path) as server:
+        budget = msgpack.unpackb(raw(server.address, "list_runs"))["memory"]["budget"]
+        assert 0 < budget <= ADDRESS_SPACE // 2
+        refused = None
+        for i in range(3):
+            try:
+                litee.Bonus(8192, backend=server.address, run=f"big{i}")
+            except litee.LiteeError as error:
+                refused = error
+                break
+        assert refused is not None and refused.code == "out_of_memory"
+        assert "--max-memory" in str(refused) and "needs" in str(refused)
+        alive(server)
+        listed = msgpack.unpackb(raw(server.address, "list_runs"))
+        assert listed["memory"]["used"] <= budget
+        assert sum(run["bytes"] for run in listed["runs"]) <= listed["memory"]["used"]
+        assert server.stop(signal.SIGTERM) == 0
+
+
+def test_episode_envs_past_the_budget_are_refused_and_change_nothing(tmp_path):
+    # An episode-scope run at dim 256 aborted the server at ~1,800 env ids.
+    with limited_server(tmp_path) as server:
+        bonus = litee.Bonus(256, scope="episode", backend=server.address, run="envs")
+        rows = np.random.default_rng(0).standard_normal((3000, 256))
+        with pytest.raises(litee.LiteeError, match="needs") as caught:
+            bonus.observe(rows, env_ids=np.arange(3000))
+        assert caught.value.code == "out_of_memory"
+        assert bonus.stats()["rows"] == 0 and bonus.stats()["matrices"] == 0
+        bonus.observe(rows[:8], env_ids=np.arange(8))
+        assert bonus.stats()["matrices"] == 8
+        alive(server)
+
+
+def test_import_state_respects_max_envs(tmp_path):
+    # import_state ignored --max-envs: 100,008 envs were accepted.
+    local = litee.Bonus(2, scope="episode")
+    local.observe(np.ones((10, 2)), env_ids=np.arange(10))
+    with limited_server(tmp_path, "--max-envs", "4") as server:
+        reply = msgpack.unpackb(raw(server.address, "import_state", run="many", state=local.state_dict()["state"]))
+        assert not reply["ok"] and reply["error"]["code"] == "too_many_envs"
+        assert "10 env ids" in reply["error"]["message"]
+        listed = msgpack.unpackb(raw(server.address, "list_runs"))
+        assert listed["runs"] == []
+
+
+def test_a_huge_request_is_refused_before_it_is_decoded(tmp_path):
+    # One 250 MB request aborted a server under a 2 GB limit. Here 200 MB of
+    # f32 rows would need 8 x 200 MB to decode under a 1.5 GB budget.
+    with limited_server(tmp_path, "--max-batch", "1000000000") as server:
+        litee.Bonus(64, backend=server.address, run="huge")
+        rows = np.zeros((800_000, 64), dtype=np.float32)
+        reply = msgpack.unpackb(raw(server.address, "observe", run="huge", embeddings=encode_embeddings(rows)))
+        assert reply["error"]["code"] == "out_of_memory", reply["error"]
+        alive(server)
+
+
+def test_long_names_and_ops_are_not_echoed_at_length(tmp_path):
+    # A 40 MiB run name came back in a 200 MiB error reply.
+    with limited_server(tmp_path) as server:
+        name = "x" * (40 << 20)
+        for op in ("stats", "open"):
+            reply = raw(server.address, op, run=name)
+            assert len(reply) < 1000
+            assert "(41943040 bytes)" in msgpack.unpackb(reply)["error"]["message"]
+        reply = raw(server.address, "y" * (1 << 20))
+        assert len(reply) < 1000 and msgpack.unpackb(reply)["error"]["code"] == "unknown_op"
+        alive(server)
