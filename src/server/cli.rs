@@ -8,6 +8,7 @@ use clap::{Parser, ValueEnum};
 
 use crate::config::MAX_DIM;
 use crate::runs::Limits;
+use crate::service::replay::ReplayLimits;
 use crate::service::{Settings, SnapshotEvery};
 
 /// Serve Litee exploration bonuses over ZeroMQ: named runs, each with its
@@ -55,6 +56,17 @@ pub struct Args {
     #[arg(long, value_name = "BYTES")]
     pub max_memory: Option<u64>,
 
+    /// Most bytes of replies kept for retries (each client's latest). A
+    /// client's entry is kept at least 60 s after it was last heard; a new
+    /// client is refused with replay_cache_full while the cache is full of
+    /// younger entries. Counted in --max-memory.
+    #[arg(long, value_name = "BYTES", default_value_t = Settings::default().replay.max_bytes)]
+    pub max_replay_bytes: u64,
+
+    /// Most clients whose latest reply is kept for retries.
+    #[arg(long, value_name = "N", default_value_t = Settings::default().replay.max_clients)]
+    pub max_clients: usize,
+
     /// Most env ids mid-episode in one episode-scope run.
     #[arg(long, value_name = "N", default_value_t = Settings::default().max_envs)]
     pub max_envs: usize,
@@ -90,6 +102,11 @@ impl Args {
             max_message_bytes: self.max_message_bytes,
             max_envs: self.max_envs,
             max_memory: self.max_memory.unwrap_or_else(default_memory_budget),
+            replay: ReplayLimits {
+                max_clients: self.max_clients,
+                max_bytes: self.max_replay_bytes,
+                ..Settings::default().replay
+            },
             data_dir: self.data_dir.clone(),
             snapshot_every: every,
             ..Settings::default()

@@ -32,6 +32,17 @@ const DECODE_GROWTH: u64 = 8;
 /// checked on import.
 const STATE_COPIES: u64 = 3;
 
+/// About how many bytes the reply to `request` takes: a few fields, and
+/// three `f64` per row for a batch.
+fn reply_estimate(request: &Request) -> u64 {
+    let rows = request
+        .embeddings
+        .as_ref()
+        .and_then(|e| e.shape.first().copied())
+        .unwrap_or(0);
+    1024u64.saturating_add(rows.saturating_mul(24))
+}
+
 /// What is sent when a reply cannot be encoded: the error reply
 /// `{v: 1, seq: nil, ok: false, error: {code: "encode_failed", message:
 /// "reply not encoded"}}`, encoded once by hand (a test checks it).
@@ -44,7 +55,7 @@ fn encode_reply(reply: &Reply) -> Vec<u8> {
         ENCODE_FAILED.to_vec()
     })
 }
-use replay::{Lookup, ReplayCache};
+use replay::{Lookup, ReplayCache, ReplayLimits};
 
 /// When runs are snapshotted besides on request and at shutdown.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -66,8 +77,9 @@ pub struct Settings {
     pub max_message_bytes: usize,
     /// Most live matrices (env ids mid-episode) in one `episode`-scope run.
     pub max_envs: usize,
-    /// Clients whose latest reply is kept for retries.
-    pub max_clients: usize,
+    /// How many clients' latest replies are kept for retries, in how many
+    /// bytes, and for how long at least.
+    pub replay: ReplayLimits,
     /// Most bytes the runs and the replay cache may hold, counted before
     /// anything is allocated.
     pub max_memory: u64,
@@ -84,7 +96,11 @@ impl Default for Settings {
             max_batch: 65_536,
             max_message_bytes: 256 << 20,
             max_envs: 4096,
-            max_clients: 65_536,
+            replay: ReplayLimits {
+                max_clients: 65_536,
+                max_bytes: 256 << 20,
+                keep_for: Duration::from_secs(60),
+            },
             max_memory: u64::MAX,
             data_dir: None,
             snapshot_every: SnapshotEvery::default(),
@@ -149,7 +165,7 @@ impl Service {
         let mut service = Service {
             runs: Runs::new(settings.limits),
             meta: BTreeMap::new(),
-            replies: ReplayCache::new(settings.max_clients),
+            replies: ReplayCache::new(settings.replay),
             last_periodic: Instant::now(),
             settings,
         };
@@ -199,7 +215,8 @@ impl Service {
             Ok(identity) => identity,
             Err(r) => return refuse(r),
         };
-        match self.replies.lookup(&client, seq) {
+        let now = Instant::now();
+        match self.replies.lookup(&client, seq, now) {
             Lookup::Replay(reply) => {
                 debug!(client = %quoted(&client), seq, "retry answered with its first reply");
                 return reply.to_vec();
@@ -238,6 +255,22 @@ impl Service {
                 ),
             ));
         };
+        if op.replays()
+            && !self
+                .replies
+                .make_room(&client, reply_estimate(&request), now)
+        {
+            let limits = self.settings.replay;
+            return refuse(Refusal::new(
+                "replay_cache_full",
+                format!(
+                    "this server keeps the latest reply of up to {} clients in {} bytes for retries, and none has been idle for {} s; retry later, or reuse this process's client id",
+                    limits.max_clients,
+                    limits.max_bytes,
+                    limits.keep_for.as_secs()
+                ),
+            ));
+        }
         let reply = match self.apply(op, &request) {
             Ok(reply) => encode_reply(&reply),
             Err(r) => {
@@ -246,7 +279,7 @@ impl Service {
             }
         };
         if op.replays() {
-            self.replies.record(&client, seq, reply.clone());
+            self.replies.record(&client, seq, reply.clone(), now);
         }
         reply
     }

@@ -1,7 +1,14 @@
 //! The retry rule: each client's latest state-changing reply, kept so that
 //! a retried request gets the first reply and is not applied twice.
+//!
+//! The cache is bounded in clients and in bytes, and no client can push
+//! out another's entry while that client may still retry: only entries idle
+//! for at least the keep time are forgotten, least recently used first.
+//! When the cache is full of younger entries, a new client's
+//! state-changing request is refused before it is applied.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
+use std::time::{Duration, Instant};
 
 /// What the cache says about an incoming `(client, seq)`.
 #[derive(Debug, PartialEq, Eq)]
@@ -14,31 +21,45 @@ pub enum Lookup<'a> {
     New,
 }
 
+/// The bounds of a [`ReplayCache`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReplayLimits {
+    /// Most clients kept.
+    pub max_clients: usize,
+    /// Most bytes kept, replies and client ids together.
+    pub max_bytes: u64,
+    /// How long an entry is kept at least after its client was last heard.
+    pub keep_for: Duration,
+}
+
 #[derive(Debug)]
 struct Entry {
     seq: u64,
     reply: Vec<u8>,
-    last_used: u64,
+    /// Its key in `by_age`.
+    age: (Instant, u64),
 }
 
-/// The latest state-changing reply of up to `capacity` clients; the client
-/// heard from least recently is forgotten first.
+/// The latest state-changing reply of each client, within [`ReplayLimits`].
 #[derive(Debug)]
 pub struct ReplayCache {
     entries: HashMap<String, Entry>,
-    capacity: usize,
-    clock: u64,
+    /// Client ids by when they were last heard (a counter breaks ties).
+    by_age: BTreeMap<(Instant, u64), String>,
+    limits: ReplayLimits,
     bytes: u64,
+    clock: u64,
 }
 
 impl ReplayCache {
-    /// An empty cache for up to `capacity` clients (at least one).
-    pub fn new(capacity: usize) -> Self {
+    /// An empty cache under `limits`.
+    pub fn new(limits: ReplayLimits) -> Self {
         ReplayCache {
             entries: HashMap::new(),
-            capacity: capacity.max(1),
-            clock: 0,
+            by_age: BTreeMap::new(),
+            limits,
             bytes: 0,
+            clock: 0,
         }
     }
 
@@ -47,81 +68,138 @@ impl ReplayCache {
         self.bytes
     }
 
-    /// Looks up request `seq` of `client`.
-    pub fn lookup(&mut self, client: &str, seq: u64) -> Lookup<'_> {
-        self.clock += 1;
-        match self.entries.get_mut(client) {
-            Some(entry) if entry.seq == seq => {
-                entry.last_used = self.clock;
-                Lookup::Replay(&entry.reply)
+    /// Looks up request `seq` of `client`, heard at `now`.
+    pub fn lookup(&mut self, client: &str, seq: u64, now: Instant) -> Lookup<'_> {
+        let Some(latest) = self.entries.get(client).map(|e| e.seq) else {
+            return Lookup::New;
+        };
+        if latest > seq {
+            return Lookup::Stale(latest);
+        }
+        if latest < seq {
+            return Lookup::New;
+        }
+        self.touch(client, now);
+        Lookup::Replay(&self.entries[client].reply)
+    }
+
+    /// Makes room for a reply of about `reply_bytes` from `client` at `now`,
+    /// forgetting only entries idle for the keep time; false when the cache
+    /// is full of younger entries.
+    pub fn make_room(&mut self, client: &str, reply_bytes: u64, now: Instant) -> bool {
+        let own = self
+            .entries
+            .get(client)
+            .map_or(0, |e| entry_bytes(client, &e.reply));
+        let new_client = usize::from(own == 0);
+        let need = entry_bytes(client, &[]) + reply_bytes;
+        loop {
+            let fits = self.entries.len() + new_client <= self.limits.max_clients
+                && self.bytes - own + need <= self.limits.max_bytes;
+            if fits {
+                return true;
             }
-            Some(entry) if entry.seq > seq => Lookup::Stale(entry.seq),
-            _ => Lookup::New,
+            let oldest_other = self
+                .by_age
+                .iter()
+                .find(|(_, id)| *id != client)
+                .map(|(&(heard, _), id)| (heard, id.clone()));
+            match oldest_other {
+                Some((heard, id)) if now.duration_since(heard) >= self.limits.keep_for => {
+                    self.forget(&id)
+                }
+                _ => return false,
+            }
         }
     }
 
-    /// Records `reply` as `client`'s answer to request `seq`.
-    pub fn record(&mut self, client: &str, seq: u64, reply: Vec<u8>) {
-        self.clock += 1;
-        if !self.entries.contains_key(client) && self.entries.len() >= self.capacity {
-            let oldest = self
-                .entries
-                .iter()
-                .min_by_key(|(_, e)| e.last_used)
-                .map(|(name, _)| name.clone());
-            if let Some(name) = oldest {
-                self.forget(&name);
-            }
-        }
+    /// Records `reply` as `client`'s answer to request `seq`, at `now`.
+    pub fn record(&mut self, client: &str, seq: u64, reply: Vec<u8>, now: Instant) {
         self.forget(client);
+        self.clock += 1;
+        let age = (now, self.clock);
         self.bytes += entry_bytes(client, &reply);
-        self.entries.insert(
-            client.to_string(),
-            Entry {
-                seq,
-                reply,
-                last_used: self.clock,
-            },
-        );
+        self.by_age.insert(age, client.to_string());
+        self.entries
+            .insert(client.to_string(), Entry { seq, reply, age });
+    }
+
+    fn touch(&mut self, client: &str, now: Instant) {
+        self.clock += 1;
+        let age = (now, self.clock);
+        if let Some(entry) = self.entries.get_mut(client) {
+            self.by_age.remove(&entry.age);
+            entry.age = age;
+            self.by_age.insert(age, client.to_string());
+        }
     }
 
     fn forget(&mut self, client: &str) {
         if let Some(entry) = self.entries.remove(client) {
+            self.by_age.remove(&entry.age);
             self.bytes -= entry_bytes(client, &entry.reply);
         }
     }
 }
 
-/// What one entry holds: its reply, its client id and their book-keeping.
+/// What one entry holds: its reply, its client id (twice) and book-keeping.
 fn entry_bytes(client: &str, reply: &[u8]) -> u64 {
-    (reply.len() + client.len() + 64) as u64
+    (reply.len() + 2 * client.len() + 96) as u64
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_retry_replays_an_older_seq_is_stale_a_newer_is_new() {
-        let mut cache = ReplayCache::new(4);
-        assert_eq!(cache.lookup("a", 1), Lookup::New);
-        cache.record("a", 1, b"one".to_vec());
-        assert_eq!(cache.lookup("a", 1), Lookup::Replay(b"one"));
-        assert_eq!(cache.lookup("b", 1), Lookup::New);
-        cache.record("a", 5, b"five".to_vec());
-        assert_eq!(cache.lookup("a", 3), Lookup::Stale(5));
-        assert_eq!(cache.lookup("a", 6), Lookup::New);
+    fn limits(max_clients: usize, max_bytes: u64) -> ReplayLimits {
+        ReplayLimits {
+            max_clients,
+            max_bytes,
+            keep_for: Duration::from_secs(60),
+        }
     }
 
     #[test]
-    fn the_least_recently_heard_client_is_forgotten_first() {
-        let mut cache = ReplayCache::new(2);
-        cache.record("a", 1, vec![1]);
-        cache.record("b", 1, vec![2]);
-        assert_eq!(cache.lookup("a", 1), Lookup::Replay(&[1]));
-        cache.record("c", 1, vec![3]);
-        assert_eq!(cache.lookup("b", 1), Lookup::New);
-        assert_eq!(cache.lookup("a", 1), Lookup::Replay(&[1]));
-        assert_eq!(cache.lookup("c", 1), Lookup::Replay(&[3]));
+    fn a_retry_replays_an_older_seq_is_stale_a_newer_is_new() {
+        let now = Instant::now();
+        let mut cache = ReplayCache::new(limits(4, 1 << 20));
+        assert_eq!(cache.lookup("a", 1, now), Lookup::New);
+        cache.record("a", 1, b"one".to_vec(), now);
+        assert_eq!(cache.lookup("a", 1, now), Lookup::Replay(b"one"));
+        assert_eq!(cache.lookup("b", 1, now), Lookup::New);
+        cache.record("a", 5, b"five".to_vec(), now);
+        assert_eq!(cache.lookup("a", 3, now), Lookup::Stale(5));
+        assert_eq!(cache.lookup("a", 6, now), Lookup::New);
+        assert_eq!(cache.bytes(), entry_bytes("a", b"five"));
+    }
+
+    #[test]
+    fn only_entries_idle_for_the_keep_time_make_room_oldest_first() {
+        let start = Instant::now();
+        let later = start + Duration::from_secs(61);
+        let mut cache = ReplayCache::new(limits(2, 1 << 20));
+        cache.record("a", 1, vec![1], start);
+        cache.record("b", 1, vec![2], start + Duration::from_secs(30));
+        // Full of entries younger than the keep time: a newcomer is refused,
+        // while a known client may always replace its own entry.
+        assert!(!cache.make_room("c", 1, start + Duration::from_secs(59)));
+        assert!(cache.make_room("a", 1, start + Duration::from_secs(59)));
+        assert!(cache.make_room("c", 1, later));
+        cache.record("c", 1, vec![3], later);
+        assert_eq!(cache.lookup("a", 1, later), Lookup::New);
+        assert_eq!(cache.lookup("b", 1, later), Lookup::Replay(&[2]));
+        assert_eq!(cache.lookup("c", 1, later), Lookup::Replay(&[3]));
+    }
+
+    #[test]
+    fn the_cache_is_bounded_in_bytes() {
+        let now = Instant::now();
+        let room = entry_bytes("a", &[0; 100]);
+        let mut cache = ReplayCache::new(limits(100, room));
+        assert!(cache.make_room("a", 100, now));
+        cache.record("a", 1, vec![0; 100], now);
+        assert!(!cache.make_room("b", 100, now));
+        assert!(cache.make_room("a", 100, now));
+        assert!(cache.make_room("b", 100, now + Duration::from_secs(60)));
     }
 }

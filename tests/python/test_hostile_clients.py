@@ -112,3 +112,39 @@ def test_long_names_and_ops_are_not_echoed_at_length(tmp_path):
         reply = raw(server.address, "y" * (1 << 20))
         assert len(reply) < 1000 and msgpack.unpackb(reply)["error"]["code"] == "unknown_op"
         alive(server)
+
+
+def test_fresh_client_ids_cannot_push_out_another_clients_retry(tmp_path):
+    # 65,536 junk requests from fresh ids evicted everyone's entries, so
+    # their retries were applied twice.
+    with limited_server(tmp_path, "--max-clients", "32") as server:
+        litee.Bonus(4, backend=server.address, run="mine")
+        socket = zmq.Context.instance().socket(zmq.DEALER)
+        socket.connect(server.address)
+        mine = encode_request("mine", 1, "observe", run="mine", embeddings=encode_embeddings(np.ones((3, 4))))
+        socket.send(mine)
+        assert socket.poll(30_000)
+        first = socket.recv()
+        replies = []
+        for i in range(100):
+            junk = encode_request(f"junk-{i}", 1, "observe", run="mine", embeddings=encode_embeddings(np.ones((1, 4))))
+            replies.append(msgpack.unpackb(raw_as(server.address, junk)))
+        applied = sum(reply["ok"] for reply in replies)
+        refused = {reply["error"]["code"] for reply in replies if not reply["ok"]}
+        assert applied < 32 and refused == {"replay_cache_full"}
+        socket.send(mine)
+        assert socket.poll(30_000)
+        assert socket.recv() == first
+        socket.close(0)
+        stats = msgpack.unpackb(raw(server.address, "stats", run="mine"))["stats"]
+        assert stats["rows"] == 3 + applied
+
+
+def raw_as(address, request):
+    socket = zmq.Context.instance().socket(zmq.DEALER)
+    socket.connect(address)
+    socket.send(request)
+    assert socket.poll(30_000)
+    reply = socket.recv()
+    socket.close(0)
+    return reply
