@@ -60,6 +60,13 @@ TASKS = {
         "budget": 200_000,
         "variants": MUJOCO_VARIANTS,
     },
+    # The paper's PPO claim (Fig. 7) at its budget: 1M steps, alpha 0.1 (Table 4).
+    "swimmer-ppo-1m": {
+        "script": "ppo_continuous.py",
+        "args": ["--env-id", "Swimmer-v5"],
+        "budget": 1_000_000,
+        "variants": {name: MUJOCO_VARIANTS[name] for name in ("off", "litee")},
+    },
     "doorkey8-ppo": {
         "script": "ppo_sparse.py",
         "args": ["--env-id", "MiniGrid-DoorKey-8x8-v0"],

@@ -109,7 +109,6 @@ impl Args {
             },
             data_dir: self.data_dir.clone(),
             snapshot_every: every,
-            ..Settings::default()
         }
     }
 }
