@@ -183,3 +183,38 @@ fn a_snapshot_the_budget_has_no_room_for_leaves_the_good_file() {
     assert_eq!(std::fs::read(&file).unwrap(), good);
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn a_snapshot_of_every_run_writes_only_the_changed_ones() {
+    let dir = std::env::temp_dir().join(format!("litee-changed-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut service = Service::new(Settings {
+        data_dir: Some(dir.clone()),
+        ..Settings::default()
+    })
+    .unwrap();
+    assert!(open_run(&mut service, 1, "a", 2).ok);
+    assert!(open_run(&mut service, 2, "b", 2).ok);
+    let snapshot = |service: &mut Service, seq| -> u64 {
+        let all = Request {
+            run: None,
+            ..request(seq, "snapshot")
+        };
+        let reply: Reply = decode(&service.handle(&encode(&all).unwrap())).unwrap();
+        reply.saved.unwrap()
+    };
+    assert_eq!(snapshot(&mut service, 3), 2);
+    let rows = Request {
+        run: Some("b".into()),
+        embeddings: Some(Embeddings::from_f64(&[0.5, 0.5], 2)),
+        ..request(4, "observe")
+    };
+    assert!(
+        decode::<Reply>(&service.handle(&encode(&rows).unwrap()))
+            .unwrap()
+            .ok
+    );
+    assert_eq!(snapshot(&mut service, 5), 1);
+    assert_eq!(snapshot(&mut service, 6), 0);
+    std::fs::remove_dir_all(dir).unwrap();
+}

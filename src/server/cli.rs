@@ -44,6 +44,12 @@ pub struct Args {
     #[arg(long, value_name = "ROWS", default_value_t = Settings::default().max_batch)]
     pub max_batch: usize,
 
+    /// Most work in one observe or query, in rows x dim^2 (the default,
+    /// 2^32, is a 65,536-row batch at dim 256, about a second here): how
+    /// long one request may hold the server from every other client.
+    #[arg(long, value_name = "ROWS_DIM2", default_value_t = Settings::default().max_work)]
+    pub max_work: u64,
+
     /// Largest request, in bytes (up to twice this, a request gets an error
     /// reply; beyond that, ZeroMQ drops the connection).
     #[arg(long, value_name = "BYTES", default_value_t = Settings::default().max_message_bytes)]
@@ -99,6 +105,7 @@ impl Args {
                 max_dim: self.max_dim,
             },
             max_batch: self.max_batch,
+            max_work: self.max_work,
             max_message_bytes: self.max_message_bytes,
             max_envs: self.max_envs,
             max_memory: self.max_memory.unwrap_or_else(default_memory_budget),

@@ -73,6 +73,9 @@ pub struct Settings {
     pub limits: Limits,
     /// Most rows in one `observe` or `query`.
     pub max_batch: usize,
+    /// Most work in one `observe` or `query`, in rows × `dim`²: a bound on
+    /// how long one request holds the server from everyone else.
+    pub max_work: u64,
     /// Largest request accepted, in bytes.
     pub max_message_bytes: usize,
     /// Most live matrices (env ids mid-episode) in one `episode`-scope run.
@@ -94,6 +97,7 @@ impl Default for Settings {
         Settings {
             limits: Limits::default(),
             max_batch: 65_536,
+            max_work: 1 << 32,
             max_message_bytes: 256 << 20,
             max_envs: 4096,
             replay: ReplayLimits {
@@ -389,6 +393,15 @@ impl Service {
                 ),
             ));
         }
+        let work = (count as u64).saturating_mul((dim as u64).saturating_mul(dim as u64));
+        let max_work = self.settings.max_work;
+        if work > max_work {
+            let rows = max_work / (dim as u64).saturating_mul(dim as u64).max(1);
+            return Err(Refusal::new(
+                "too_much_work",
+                format!("a batch of {count} rows at dim {dim} is {work} rows x dim^2 of work, over this server's limit of {max_work} (--max-work); send at most {rows} rows per request"),
+            ));
+        }
         let ids = request.env_ids.as_deref();
         let engine = self.runs.get(name)?;
         let config = engine.config().clone();
@@ -457,9 +470,10 @@ impl Service {
                 "this server keeps no snapshots: start it with --data-dir",
             ));
         }
+        // Without a run, only the runs changed since their last snapshot.
         let names: Vec<String> = match &request.run {
             Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
-            None => self.runs.names().map(String::from).collect(),
+            None => self.changed(),
         };
         for name in &names {
             self.save(name).map_err(|e| {
@@ -592,16 +606,19 @@ impl Service {
         if self.settings.data_dir.is_none() {
             return 0;
         }
-        let changed: Vec<String> = self
-            .meta
-            .iter()
-            .filter(|(_, m)| m.dirty)
-            .map(|(name, _)| name.clone())
-            .collect();
-        changed
+        self.changed()
             .iter()
             .filter(|name| self.save(name).is_ok())
             .count()
+    }
+
+    /// The runs changed since their last snapshot.
+    fn changed(&self) -> Vec<String> {
+        self.meta
+            .iter()
+            .filter(|(_, m)| m.dirty)
+            .map(|(name, _)| name.clone())
+            .collect()
     }
 
     /// Runs the periodic snapshot when it is due at `now`.

@@ -148,3 +148,15 @@ def raw_as(address, request):
     reply = socket.recv()
     socket.close(0)
     return reply
+
+
+def test_one_request_cannot_hold_the_server_for_seconds(tmp_path):
+    # A dim-4096, 2,048-row observe held every other client for 25 s.
+    with limited_server(tmp_path) as server:
+        bonus = litee.Bonus(4096, backend=server.address, run="slow")
+        with pytest.raises(litee.LiteeError, match="send at most 256 rows per request") as caught:
+            bonus.observe(np.ones((2048, 4096), dtype=np.float32))
+        assert caught.value.code == "too_much_work"
+        assert bonus.stats()["rows"] == 0
+        bonus.observe(np.ones((256, 4096), dtype=np.float32))
+        alive(server)
