@@ -7,7 +7,8 @@
 //! old snapshot or the new one, never a torn file under the real name.
 
 use std::fs;
-use std::io::{self, Write};
+use std::io::{self, Read, Write};
+use std::os::unix::fs::{DirBuilderExt, FileTypeExt, OpenOptionsExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 
 use crate::engine::Engine;
@@ -66,21 +67,90 @@ pub fn decode(bytes: &[u8]) -> Result<(String, Engine), String> {
     Ok((name.to_string(), engine))
 }
 
+/// Creates the data folder if it is missing, readable by its owner only
+/// (0700). An existing folder keeps its mode; [`open_to_others`] tells
+/// whether others can read it.
+pub fn create_dir(dir: &Path) -> io::Result<()> {
+    fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(dir)
+}
+
+/// Whether users other than the owner may read or enter `dir`.
+pub fn open_to_others(dir: &Path) -> io::Result<bool> {
+    Ok(fs::metadata(dir)?.permissions().mode() & 0o077 != 0)
+}
+
 /// Writes run `name`'s snapshot into `dir` atomically: encoded in full
-/// first, then a temporary file, synced, renamed over the old snapshot, then
-/// the folder synced. Any failure leaves the old snapshot as it was.
+/// first, then a new temporary file (0600, never through a symlink or into
+/// an existing file), synced, renamed over the old snapshot, then the folder
+/// synced. Any failure removes the temporary file and leaves the old
+/// snapshot as it was.
 pub fn write(dir: &Path, name: &str, engine: &Engine) -> io::Result<PathBuf> {
     let path = path_of(dir, name);
     let temporary = dir.join(format!(".{name}.{EXTENSION}.tmp"));
     let bytes = encode(name, engine)?;
-    {
-        let mut file = fs::File::create(&temporary)?;
-        file.write_all(&bytes)?;
-        file.sync_all()?;
+    // A leftover or planted temporary name is removed, not followed: removing
+    // a symlink removes the link itself.
+    match fs::remove_file(&temporary) {
+        Err(e) if e.kind() != io::ErrorKind::NotFound => return Err(e),
+        _ => {}
     }
-    fs::rename(&temporary, &path)?;
+    let written = fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(&temporary)
+        .and_then(|mut file| {
+            file.write_all(&bytes)?;
+            file.sync_all()
+        })
+        .and_then(|()| fs::rename(&temporary, &path));
+    if let Err(e) = written {
+        let _ = fs::remove_file(&temporary);
+        return Err(e);
+    }
     fs::File::open(dir)?.sync_all()?;
     Ok(path)
+}
+
+/// Renames `path` to `<path>.<suffix>`, or `<path>.<suffix>.N` with the
+/// first free `N`, so an earlier file set aside is never replaced; returns
+/// the new path.
+pub fn set_aside(path: &Path, suffix: &str) -> io::Result<PathBuf> {
+    let base = path.as_os_str().to_string_lossy().into_owned();
+    let free = (0..1000)
+        .map(|n| match n {
+            0 => PathBuf::from(format!("{base}.{suffix}")),
+            n => PathBuf::from(format!("{base}.{suffix}.{n}")),
+        })
+        .find(|candidate| fs::symlink_metadata(candidate).is_err())
+        .ok_or_else(|| io::Error::other(format!("1000 files named {base}.{suffix}.* already")))?;
+    fs::rename(path, &free)?;
+    Ok(free)
+}
+
+/// The bytes of a snapshot file, refusing anything but a regular file: a
+/// symlink is not followed and a FIFO cannot block the read.
+fn read_regular(path: &Path) -> io::Result<Vec<u8>> {
+    let mut file = fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
+        .open(path)?;
+    let kind = file.metadata()?.file_type();
+    if !kind.is_file() {
+        let what = if kind.is_fifo() {
+            "a FIFO"
+        } else {
+            "not a regular file"
+        };
+        return Err(io::Error::other(format!("{what}, not read")));
+    }
+    let mut bytes = Vec::new();
+    file.read_to_end(&mut bytes)?;
+    Ok(bytes)
 }
 
 /// What [`restore`] found in a folder.
@@ -109,7 +179,7 @@ pub fn restore(dir: &Path) -> io::Result<Restored> {
             .and_then(|s| s.to_str())
             .unwrap_or_default()
             .to_string();
-        let outcome = fs::read(&path)
+        let outcome = read_regular(&path)
             .map_err(|e| e.to_string())
             .and_then(|bytes| decode(&bytes))
             .and_then(|(name, engine)| {
@@ -122,10 +192,9 @@ pub fn restore(dir: &Path) -> io::Result<Restored> {
         match outcome {
             Ok(run) => restored.runs.push(run),
             Err(reason) => {
-                let aside = path.with_extension(format!("{EXTENSION}.corrupt"));
-                let reason = match fs::rename(&path, &aside) {
-                    Ok(()) => reason,
-                    Err(e) => format!("{reason}; could not set it aside: {e}"),
+                let (aside, reason) = match set_aside(&path, "corrupt") {
+                    Ok(aside) => (aside, reason),
+                    Err(e) => (path, format!("{reason}; could not set it aside: {e}")),
                 };
                 restored.set_aside.push((aside, reason));
             }

@@ -92,6 +92,7 @@ fn serve(args: &Args) -> Result<(), String> {
         .and_then(|()| socket.set_rcvtimeo(POLL.as_millis() as i32))
         .map_err(|e| format!("cannot set socket options: {e}"))?;
     for endpoint in &args.bind {
+        refuse_a_taken_ipc_path(endpoint)?;
         socket
             .bind(endpoint)
             .map_err(|e| format!("cannot bind {endpoint}: {e}"))?;
@@ -129,9 +130,38 @@ fn serve(args: &Args) -> Result<(), String> {
         service.tick(Instant::now());
     }
     info!("stopping: writing snapshots");
-    let saved = service.save_changed();
+    let (saved, failed) = service.save_changed();
+    if failed > 0 {
+        return Err(format!(
+            "stopped with {failed} changed runs not written (see the errors above); their previous snapshots are kept"
+        ));
+    }
     info!(saved, "stopped");
     Ok(())
+}
+
+/// Binding an ipc endpoint makes libzmq delete whatever is at its path.
+/// Only a stale socket, one nobody listens on, may go: anything else there,
+/// or a live server, stops this one from starting.
+fn refuse_a_taken_ipc_path(endpoint: &str) -> Result<(), String> {
+    use std::os::unix::fs::FileTypeExt;
+    let Some(path) = endpoint.strip_prefix("ipc://") else {
+        return Ok(());
+    };
+    let Ok(found) = std::fs::symlink_metadata(path) else {
+        return Ok(());
+    };
+    if !found.file_type().is_socket() {
+        return Err(format!(
+            "cannot bind {endpoint}: {path} exists and is not a socket; remove it or pick another path"
+        ));
+    }
+    match std::os::unix::net::UnixStream::connect(path) {
+        Ok(_) => Err(format!(
+            "cannot bind {endpoint}: another server is listening there"
+        )),
+        Err(_) => Ok(()),
+    }
 }
 
 /// One message's frames, read in place (no copies).
@@ -143,14 +173,28 @@ fn receive(socket: &zmq::Socket) -> Result<Vec<zmq::Message>, zmq::Error> {
     Ok(frames)
 }
 
+/// Most envelope frames a request may carry: the peer's identity, REQ's
+/// empty delimiter, and a few routing frames of proxies in between.
+const MAX_ENVELOPE_FRAMES: usize = 4;
+
+/// Most bytes of envelope frames that are sent back with a reply.
+const MAX_ENVELOPE_BYTES: usize = 1024;
+
 /// Answers one message: its last frame is the request, the frames before
 /// it (the peer's identity, and REQ's empty delimiter) are sent back first.
+/// A longer envelope is not echoed: only the identity gets the refusal.
 fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<zmq::Message>) {
     let Some(body) = frames.pop() else { return };
     if frames.is_empty() {
         return;
     }
-    let reply = service.handle(&body);
+    let envelope: usize = frames.iter().map(|f| f.len()).sum();
+    let reply = if frames.len() > MAX_ENVELOPE_FRAMES || envelope > MAX_ENVELOPE_BYTES {
+        frames.truncate(1);
+        service.refuse_envelope(&body)
+    } else {
+        service.handle(&body)
+    };
     let sent = frames
         .into_iter()
         .try_for_each(|frame| socket.send(frame, zmq::SNDMORE))

@@ -174,7 +174,10 @@ impl Service {
             settings,
         };
         if let Some(dir) = service.settings.data_dir.clone() {
-            std::fs::create_dir_all(&dir)?;
+            snapshot::create_dir(&dir)?;
+            if snapshot::open_to_others(&dir)? {
+                warn!(dir = %dir.display(), "the data folder is readable by other users: chmod 700 it");
+            }
             let restored = snapshot::restore(&dir)?;
             for (path, reason) in &restored.set_aside {
                 warn!(file = %path.display(), reason = %reason, "snapshot set aside, not loaded");
@@ -192,7 +195,13 @@ impl Service {
                             },
                         );
                     }
-                    Err(e) => warn!(run = %name, reason = %e, "snapshot not restored"),
+                    Err(e) => {
+                        // Renamed so that a new run of the same name cannot overwrite it.
+                        let kept =
+                            snapshot::set_aside(&snapshot::path_of(&dir, &name), "unrestored");
+                        let kept = kept.map_or_else(|e| e.to_string(), |p| p.display().to_string());
+                        warn!(run = %name, reason = %e, kept = %kept, "snapshot not restored")
+                    }
                 }
             }
         }
@@ -286,6 +295,14 @@ impl Service {
             self.replies.record(&client, seq, reply.clone(), now);
         }
         reply
+    }
+
+    /// The refusal of a request whose transport envelope is too long; the
+    /// request itself is not looked at beyond its `seq`.
+    pub fn refuse_envelope(&self, body: &[u8]) -> Vec<u8> {
+        let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
+        let message = "the message carries too many envelope frames (at most 4, 1024 bytes)";
+        encode_reply(&Reply::error(seq, "bad_request", message.into()))
     }
 
     fn apply(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
@@ -475,13 +492,24 @@ impl Service {
             Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
             None => self.changed(),
         };
-        for name in &names {
-            self.save(name).map_err(|e| {
-                Refusal::new(
-                    "snapshot_failed",
-                    format!("snapshot of run {}: {e}", quoted(name)),
-                )
-            })?;
+        // One run failing (a full disk) does not stop the others.
+        let failed: Vec<String> = names
+            .iter()
+            .filter_map(|name| {
+                let e = self.save(name).err()?;
+                Some(format!("{}: {e}", quoted(name)))
+            })
+            .collect();
+        if !failed.is_empty() {
+            return Err(Refusal::new(
+                "snapshot_failed",
+                format!(
+                    "{} of {} runs not written, their previous snapshots kept: {}",
+                    failed.len(),
+                    names.len(),
+                    failed.join("; ")
+                ),
+            ));
         }
         reply.saved = Some(names.len() as u64);
         Ok(())
@@ -601,15 +629,17 @@ impl Service {
     }
 
     /// Snapshots every run changed since its last snapshot; returns how
-    /// many were written.
-    pub fn save_changed(&mut self) -> usize {
+    /// many were written and how many failed (each failure is logged).
+    pub fn save_changed(&mut self) -> (usize, usize) {
         if self.settings.data_dir.is_none() {
-            return 0;
+            return (0, 0);
         }
-        self.changed()
+        let changed = self.changed();
+        let written = changed
             .iter()
             .filter(|name| self.save(name).is_ok())
-            .count()
+            .count();
+        (written, changed.len() - written)
     }
 
     /// The runs changed since their last snapshot.

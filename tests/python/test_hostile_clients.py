@@ -7,7 +7,9 @@ failure here is the server's abort, never the host's memory.
 """
 
 import itertools
+import os
 import signal
+import subprocess
 
 import msgpack
 import numpy as np
@@ -159,4 +161,95 @@ def test_one_request_cannot_hold_the_server_for_seconds(tmp_path):
         assert caught.value.code == "too_much_work"
         assert bonus.stats()["rows"] == 0
         bonus.observe(np.ones((256, 4096), dtype=np.float32))
+        alive(server)
+
+
+def test_snapshots_never_follow_a_planted_symlink_and_are_private(tmp_path):
+    # The temp file was opened with File::create, which followed a planted
+    # symlink: a host file was overwritten with snapshot bytes.
+    data = tmp_path / "data"
+    data.mkdir(mode=0o700)
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    (data / ".r.litee.tmp").symlink_to(victim)
+    with limited_server(tmp_path, "--data-dir", str(data)) as server:
+        bonus = litee.Bonus(4, backend=server.address, run="r")
+        bonus.observe(np.ones((2, 4)))
+        bonus.snapshot()
+        assert server.stop(signal.SIGTERM) == 0
+    assert victim.read_text() == "precious"
+    snapshot = data / "r.litee"
+    assert snapshot.is_file() and not snapshot.is_symlink()
+    assert snapshot.stat().st_mode & 0o777 == 0o600
+    assert not (data / ".r.litee.tmp").exists()
+
+
+def test_a_new_data_dir_is_private(tmp_path):
+    data = tmp_path / "fresh" / "data"
+    with limited_server(tmp_path, "--data-dir", str(data)):
+        assert data.stat().st_mode & 0o777 == 0o700
+
+
+def test_a_fifo_or_a_second_corrupt_file_never_blocks_or_replaces(tmp_path):
+    # A FIFO named *.litee blocked start-up forever; a new .corrupt replaced an older one.
+    data = tmp_path / "data"
+    data.mkdir(mode=0o700)
+    os.mkfifo(data / "pipe.litee")
+    (data / "junk.litee").write_bytes(b"not a snapshot")
+    (data / "junk.litee.corrupt").write_bytes(b"older evidence")
+    with limited_server(tmp_path, "--data-dir", str(data)) as server:
+        alive(server)
+        assert server.logged("FIFO")
+    assert (data / "junk.litee.corrupt").read_bytes() == b"older evidence"
+    assert (data / "junk.litee.corrupt.1").read_bytes() == b"not a snapshot"
+
+
+def test_a_snapshot_not_restored_is_kept_aside_not_overwritten(tmp_path):
+    data = tmp_path / "data"
+    with limited_server(tmp_path, "--data-dir", str(data)) as server:
+        litee.Bonus(64, backend=server.address, run="wide").observe(np.ones((3, 64)))
+        assert server.stop(signal.SIGTERM) == 0
+    kept = (data / "wide.litee").read_bytes()
+    with limited_server(tmp_path, "--data-dir", str(data), "--max-dim", "32") as server:
+        assert server.logged("snapshot not restored")
+        litee.Bonus(8, backend=server.address, run="wide").observe(np.ones((1, 8)))
+        assert server.stop(signal.SIGTERM) == 0
+    assert (data / "wide.litee.unrestored").read_bytes() == kept
+
+
+def start_exit(*args):
+    done = subprocess.run([str(BINARY), *args], capture_output=True, text=True, timeout=30)
+    return done.returncode, done.stderr
+
+
+def test_an_ipc_path_is_never_deleted_unless_it_is_a_stale_socket(tmp_path):
+    # Binding deleted whatever file was at the path, and a second server on
+    # the same path started silently and stole new clients.
+    taken = tmp_path / "not-a-socket"
+    taken.write_text("keep me")
+    code, log = start_exit("--bind", f"ipc://{taken}")
+    assert code != 0 and "is not a socket" in log
+    assert taken.read_text() == "keep me"
+    with limited_server(tmp_path) as server:
+        code, log = start_exit("--bind", server.address)
+        assert code != 0 and "another server is listening" in log
+        alive(server)
+        server.process.kill()
+        server.process.wait(10)
+    # What a killed server leaves is a stale socket: a new server takes it.
+    with limited_server(tmp_path) as server:
+        alive(server)
+
+
+def test_a_long_envelope_is_not_echoed(tmp_path):
+    with limited_server(tmp_path) as server:
+        socket = zmq.Context.instance().socket(zmq.DEALER)
+        socket.connect(server.address)
+        socket.send_multipart([b"x" * 1000] * 10 + [encode_request("env", 7, "ping")])
+        assert socket.poll(30_000)
+        frames = socket.recv_multipart()
+        assert len(frames) == 1
+        reply = msgpack.unpackb(frames[0])
+        assert reply["seq"] == 7 and reply["error"]["code"] == "bad_request"
+        socket.close(0)
         alive(server)
