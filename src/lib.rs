@@ -10,7 +10,7 @@
 //! - [`state`]: versioned bytes of a run's whole state;
 //! - [`runs`]: named runs under a host's limits, and [`snapshot`]: their
 //!   files, written atomically;
-//! - [`service`] (feature `server`, on by default): the request/reply
+//! - [`service`] (feature `service`, part of `server`, on by default): the request/reply
 //!   vocabulary of the sidecar and the handler that keeps runs, retries and
 //!   snapshots;
 //! - [`server`]: the ZeroMQ transport and the `litee-server` command line;
@@ -31,7 +31,7 @@ pub mod error;
 pub mod runs;
 #[cfg(feature = "server")]
 pub mod server;
-#[cfg(feature = "server")]
+#[cfg(feature = "service")]
 pub mod service;
 pub mod snapshot;
 pub mod state;

@@ -72,6 +72,7 @@ fn serve(args: &Args) -> Result<(), String> {
         signal_hook::flag::register(signal, Arc::clone(&stop))
             .map_err(|e| format!("cannot handle signal {signal}: {e}"))?;
     }
+    let open_files = raise_open_file_limit();
     let settings = args.settings();
     let mut service = Service::new(settings.clone()).map_err(|e| {
         let dir = settings
@@ -106,6 +107,7 @@ fn serve(args: &Args) -> Result<(), String> {
         version = env!("CARGO_PKG_VERSION"),
         runs = service.runs().len(),
         max_memory = settings.max_memory,
+        open_files,
         "ready"
     );
 
@@ -138,6 +140,33 @@ fn serve(args: &Args) -> Result<(), String> {
     }
     info!(saved, "stopped");
     Ok(())
+}
+
+/// Raises the soft limit on open files to the hard one and returns the limit
+/// in force. Every connection holds a file descriptor, and when accepting
+/// one fails for want of a descriptor, libzmq 4.3.4 aborts (ipc) or spins
+/// (tcp); a server should reach the hard limit before that can happen.
+fn raise_open_file_limit() -> u64 {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit and setrlimit read or write only the struct passed.
+    unsafe {
+        if libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit) != 0 {
+            return 0;
+        }
+        if limit.rlim_cur < limit.rlim_max {
+            let raised = libc::rlimit {
+                rlim_cur: limit.rlim_max,
+                rlim_max: limit.rlim_max,
+            };
+            if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
+                return raised.rlim_cur;
+            }
+        }
+    }
+    limit.rlim_cur
 }
 
 /// Binding an ipc endpoint makes libzmq delete whatever is at its path.

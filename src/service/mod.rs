@@ -184,7 +184,16 @@ impl Service {
             }
             for (name, engine) in restored.runs {
                 let rows = engine.stats().rows;
-                match service.runs.insert(&name, engine) {
+                let admitted = service
+                    .check_imported(&engine, 0)
+                    .map_err(|r| r.message)
+                    .and_then(|()| {
+                        service
+                            .runs
+                            .insert(&name, engine)
+                            .map_err(|e| e.to_string())
+                    });
+                match admitted {
                     Ok(()) => {
                         info!(run = %name, rows, "run restored");
                         service.meta.insert(
@@ -521,6 +530,21 @@ impl Service {
         // The decoded engine and the copies its checks make.
         self.reserve(STATE_COPIES * state.len() as u64, "importing this state")?;
         let engine = Engine::import(state.as_slice())?;
+        self.check_imported(&engine, self.runs.get(name).map_or(0, Engine::bytes))?;
+        reply.config = Some(WireConfig::from_config(engine.config()));
+        reply.rows = Some(engine.stats().rows);
+        self.runs.insert(name, engine)?;
+        info!(run = %name, rows = reply.rows, "state imported");
+        let meta = self.meta.entry(name.to_string()).or_default();
+        meta.dirty = true;
+        meta.rows_at_snapshot = 0;
+        Ok(())
+    }
+
+    /// Whether an imported or restored run fits this server's limits: its
+    /// dim, its env ids mid-episode, and the memory it adds beyond the
+    /// `replaced` bytes of the run it takes the place of.
+    fn check_imported(&self, engine: &Engine, replaced: u64) -> Result<(), Refusal> {
         let limit = self.settings.limits.max_dim;
         let (dim, matrices) = (engine.config().dim, engine.stats().matrices);
         if dim > limit {
@@ -535,17 +559,8 @@ impl Service {
                 ),
             ));
         }
-        let replaced = self.runs.get(name).map_or(0, Engine::bytes);
         let grows = engine.bytes().saturating_sub(replaced);
-        self.reserve(grows, "the imported run")?;
-        reply.config = Some(WireConfig::from_config(engine.config()));
-        reply.rows = Some(engine.stats().rows);
-        self.runs.insert(name, engine)?;
-        info!(run = %name, rows = reply.rows, "state imported");
-        let meta = self.meta.entry(name.to_string()).or_default();
-        meta.dirty = true;
-        meta.rows_at_snapshot = 0;
-        Ok(())
+        self.reserve(grows, "the imported run")
     }
 
     fn close(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
@@ -603,15 +618,12 @@ impl Service {
     /// Snapshots run `name` if a data folder is set and the memory budget
     /// has room for its encoding.
     fn save(&mut self, name: &str) -> io::Result<()> {
-        if self.settings.data_dir.is_none() {
-            return Ok(());
-        }
-        let engine = self.runs.get(name).map_err(io::Error::other)?;
-        self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
-            .map_err(|r| io::Error::other(r.message))?;
         let Some(dir) = &self.settings.data_dir else {
             return Ok(());
         };
+        let engine = self.runs.get(name).map_err(io::Error::other)?;
+        self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
+            .map_err(|r| io::Error::other(r.message))?;
         let rows = engine.stats().rows;
         match snapshot::write(dir, name, engine) {
             Ok(path) => {

@@ -10,6 +10,7 @@ import itertools
 import os
 import signal
 import subprocess
+import time
 
 import msgpack
 import numpy as np
@@ -253,3 +254,30 @@ def test_a_long_envelope_is_not_echoed(tmp_path):
         assert reply["seq"] == 7 and reply["error"]["code"] == "bad_request"
         socket.close(0)
         alive(server)
+
+
+@pytest.mark.parametrize("transport", ["ipc", "tcp"])
+def test_many_connections_under_a_low_soft_fd_limit_do_not_take_the_server_down(tmp_path, transport):
+    # At the fd limit an ipc connection hit a libzmq assertion and aborted
+    # the server. The server raises its soft limit to the hard one at start.
+    endpoint = f"ipc://{tmp_path}/litee.sock" if transport == "ipc" else "tcp://127.0.0.1:*"
+    command = ["prlimit", "--nofile=64:4096", str(BINARY)]
+    with Server("--bind", endpoint, command=command) as server:
+        context = zmq.Context()
+        sockets = []
+        for i in range(150):
+            socket = context.socket(zmq.DEALER)
+            socket.connect(server.address)
+            socket.send(encode_request(f"c{i}", 1, "ping"))
+            sockets.append(socket)
+        deadline = time.monotonic() + 60
+        for socket in sockets:
+            while not socket.poll(100):
+                assert server.process.poll() is None, "the server died"
+                assert time.monotonic() < deadline, "no reply within a minute: the server is stuck"
+            assert msgpack.unpackb(socket.recv())["ok"]
+        for socket in sockets:
+            socket.close(0)
+        context.term()
+        alive(server)
+        assert server.logged("open_files=4096")
