@@ -11,6 +11,6 @@ export PATH="$root/.venv/bin:$PATH"
 echo "== cargo fmt";            cargo fmt --check
 echo "== cargo clippy";         cargo clippy --all-targets -- -D warnings
 echo "== cargo clippy (python)"; cargo clippy --features python -- -D warnings
-echo "== ruff";                 ruff check python_client tests examples bench && ruff format --check python_client tests examples bench
+echo "== ruff";                 ruff check python_client tests examples bench fuzz && ruff format --check python_client tests examples bench fuzz
 echo "== cargo test";           cargo test
 echo "== pytest";               python -m pytest tests/python -q

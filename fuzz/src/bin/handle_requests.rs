@@ -1,0 +1,53 @@
+//! The request handler over sequences: the input is requests, each behind a
+//! two-byte little-endian length, answered by one service in turn; a
+//! zero-length entry snapshots every run and restarts the service from its
+//! data folder. Nothing may panic, and every reply must decode.
+
+use std::path::PathBuf;
+
+use litee::runs::Limits;
+use litee::service::protocol::{decode, Reply};
+use litee::service::{Service, Settings};
+
+fn settings(dir: &PathBuf) -> Settings {
+    Settings {
+        limits: Limits {
+            max_runs: 8,
+            max_dim: 64,
+        },
+        max_batch: 256,
+        max_envs: 16,
+        max_memory: 64 << 20,
+        data_dir: Some(dir.clone()),
+        ..Settings::default()
+    }
+}
+
+fn main() {
+    // On tmpfs where there is one: snapshots sync their files, which on a
+    // disk would slow every case a hundredfold.
+    let shm = std::path::Path::new("/dev/shm");
+    let base = if shm.is_dir() {
+        shm.to_path_buf()
+    } else {
+        std::env::temp_dir()
+    };
+    let dir = base.join(format!("litee-fuzz-handler-{}", std::process::id()));
+    afl::fuzz!(|data: &[u8]| {
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut service = Service::new(settings(&dir)).unwrap();
+        let mut rest = data;
+        while let [lo, hi, tail @ ..] = rest {
+            let len = usize::from(u16::from_le_bytes([*lo, *hi])).min(tail.len());
+            let (request, after) = tail.split_at(len);
+            rest = after;
+            if request.is_empty() {
+                service.save_changed();
+                service = Service::new(settings(&dir)).unwrap();
+                continue;
+            }
+            let reply = service.handle(request);
+            assert!(decode::<Reply>(&reply).is_ok(), "an undecodable reply");
+        }
+    });
+}
