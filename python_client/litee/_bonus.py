@@ -36,7 +36,7 @@ class Bonus:
     Args:
         dim: embedding length d.
         ridge: lambda; A starts as lambda * I (> 0).
-        alpha: exploration coefficient (>= 0); reward delta is alpha * bonus.
+        alpha: exploration coefficient (0 to 1e100); reward delta is alpha * bonus.
         mode: "ucb" (sqrt(b)) or "ts" (Thompson draw N(0, b)).
         scope: "run" (one A shared by all envs) or "episode" (one A per env id,
             reset when that env's episode ends).
