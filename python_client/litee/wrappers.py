@@ -90,7 +90,9 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._holder.bonus
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        if self._holder.bonus is not None:
+        # An evaluation wrapper (update=False) leaves every state alone, even
+        # when it shares a training Bonus whose env 0 is mid-episode.
+        if self._holder.bonus is not None and self.update:
             self._holder.bonus.end_episodes([0])
         return self.env.reset(seed=seed, options=options)
 
@@ -104,7 +106,7 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info = dict(info)
         info["extrinsic_reward"] = reward
         info["litee_bonus"] = delta
-        if terminated or truncated:
+        if (terminated or truncated) and self.update:
             bonus.end_episodes(ids)
         return obs, float(reward) + delta, terminated, truncated, info
 
@@ -168,7 +170,7 @@ class VectorLiteeBonus(VectorWrapper):
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         mask = None if options is None else options.get("reset_mask")
         starting = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-        if self._holder.bonus is not None:
+        if self._holder.bonus is not None and self.update:
             self._holder.bonus.end_episodes(np.flatnonzero(starting))
         self._resetting &= ~starting
         return self.env.reset(seed=seed, options=options)
@@ -194,7 +196,7 @@ class VectorLiteeBonus(VectorWrapper):
             if observed.any():
                 deltas[observed] = learn(embeddings[observed], self._env_ids[observed]).reward
         finished = done & observed
-        if finished.any():
+        if finished.any() and self.update:
             bonus.end_episodes(self._env_ids[finished])
         self._resetting = done
 

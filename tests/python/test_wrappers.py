@@ -120,6 +120,41 @@ def test_evaluation_mode_queries_and_learns_nothing():
     assert bonus.stats()["rows"] == 0
 
 
+def test_evaluation_wrappers_sharing_a_training_bonus_change_none_of_its_state():
+    # An update=False wrapper once called end_episodes, so an evaluation
+    # episode ending reset the training run's env-0 matrix in episode scope.
+    bonus = litee.Bonus(D, scope="episode", mode="ts", normalize="std")
+    train = VectorLiteeBonus(cartpoles(2, AutoresetMode.NEXT_STEP), Projection(4), bonus)
+    train.reset(seed=5)
+    for _ in range(5):
+        train.step(train.action_space.sample())
+    before = bonus.state_dict()
+    single = LiteeBonus(gym.make("CartPole-v1"), Projection(4), bonus, update=False)
+    vector = VectorLiteeBonus(cartpoles(2, AutoresetMode.SAME_STEP), Projection(4), bonus, update=False)
+    single.reset(seed=6)
+    vector.reset(seed=6)
+    ended = 0
+    for _ in range(200):
+        _, _, term, trunc, _ = single.step(single.action_space.sample())
+        if term or trunc:
+            ended += 1
+            single.reset()
+        _, _, terms, truncs, _ = vector.step(vector.action_space.sample())
+        ended += int((terms | truncs).sum())
+    assert ended > 0, "random CartPole episodes end within 200 steps"
+    after = bonus.state_dict()
+    # Queries move only the separate query stream; strip it by comparing
+    # what a fresh query-free observe gives on both states.
+    probe = np.random.default_rng(7).standard_normal((4, D))
+    replay = {}
+    for name, state in (("before", before), ("after", after)):
+        copy = litee.Bonus(D, scope="episode", mode="ts", normalize="std")
+        copy.load_state_dict(state)
+        replay[name] = copy.observe(probe, [0, 1, 0, 1]).variance
+    np.testing.assert_array_equal(replay["before"], replay["after"])
+    assert bonus.stats()["matrices"] == 2
+
+
 def test_vector_reset_ends_every_episode():
     envs = cartpoles(2, AutoresetMode.NEXT_STEP)
     env = VectorLiteeBonus(envs, Projection(4), scope="episode")
