@@ -1,4 +1,4 @@
-//! The configuration of one run, as `shared/bonus-semantics.md` defines it.
+//! The configuration of one run, as `docs/semantics.md` §1 defines it.
 
 use std::fmt;
 use std::str::FromStr;

@@ -3,7 +3,7 @@
 //! The bonus of a transition is a linear-bandit width on `φ(s′)`, the
 //! critic's embedding of the next state: UCB `√(φᵀA⁻¹φ)` or a Thompson draw
 //! `N(0, φᵀA⁻¹φ)`, with `A = λI + Σφφᵀ`; the reward becomes `r + α·bonus`.
-//! `shared/bonus-semantics.md` is the exact contract.
+//! `docs/semantics.md` is the exact contract.
 //!
 //! Layers, bottom up:
 //! - [`engine`]: the pure engine (math and state, no I/O);

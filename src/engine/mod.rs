@@ -1,6 +1,6 @@
 //! The pure bonus engine: math and state, no I/O.
 //!
-//! An [`Engine`] is one run of `shared/bonus-semantics.md`: its config, its
+//! An [`Engine`] is one run of the contract in `docs/semantics.md`: its config, its
 //! design matrices (one, or one per env in `episode` scope), the running
 //! moments of raw bonuses and the seeded Thompson-sampling streams.
 

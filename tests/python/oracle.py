@@ -1,4 +1,4 @@
-"""An independent numpy implementation of shared/bonus-semantics.md.
+"""An independent numpy implementation of the contract in docs/semantics.md.
 
 Plain and slow on purpose: A is summed explicitly and every variance is a
 Cholesky solve in float64. Thompson draws cannot be reproduced here (they come
