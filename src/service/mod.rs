@@ -19,8 +19,8 @@ use crate::error::quoted;
 use crate::runs::{Limits, Opened, RunError, Runs};
 use crate::snapshot;
 use protocol::{
-    decode, encode, f64_bytes, Header, Op, Reply, Request, RunInfo, WireConfig, WireMemory,
-    PROTOCOL_VERSION,
+    decode, encode, f64_bytes, Header, Op, Reply, Request, RequestHead, RunInfo, WireConfig,
+    WireMemory, PROTOCOL_VERSION,
 };
 
 /// The most a request grows when decoded: a one-byte MessagePack integer
@@ -253,29 +253,9 @@ impl Service {
             }
             Lookup::New => {}
         }
-        let decoding = DECODE_GROWTH * body.len() as u64;
-        if let Err(r) = self.reserve(decoding, "decoding this request") {
-            return refuse(r);
-        }
-        let request: Request = match decode(body) {
-            Ok(request) => request,
-            Err(e) => {
-                return refuse(Refusal::new(
-                    "bad_request",
-                    format!("malformed request: {e}"),
-                ))
-            }
-        };
-        let Some(op) = Op::from_name(&request.op) else {
-            let known: Vec<&str> = Op::ALL.iter().map(|(name, _)| *name).collect();
-            return refuse(Refusal::new(
-                "unknown_op",
-                format!(
-                    "unknown op {}; known: {}",
-                    quoted(&request.op),
-                    known.join(", ")
-                ),
-            ));
+        let (op, request) = match self.decode_request(body) {
+            Ok(decoded) => decoded,
+            Err(r) => return refuse(r),
         };
         if op.replays()
             && !self
@@ -304,6 +284,29 @@ impl Service {
             self.replies.record(&client, seq, reply.clone(), now);
         }
         reply
+    }
+
+    /// The request's op and fields; the bulk fields are decoded only for the
+    /// ops that read them, once the memory budget has room for them.
+    fn decode_request(&self, body: &[u8]) -> Result<(Op, Request), Refusal> {
+        let malformed = |e: String| Refusal::new("bad_request", format!("malformed request: {e}"));
+        let head: RequestHead = decode(body).map_err(malformed)?;
+        let Some(op) = Op::from_name(&head.op) else {
+            let known: Vec<&str> = Op::ALL.iter().map(|(name, _)| *name).collect();
+            return Err(Refusal::new(
+                "unknown_op",
+                format!(
+                    "unknown op {}; known: {}",
+                    quoted(&head.op),
+                    known.join(", ")
+                ),
+            ));
+        };
+        if !op.reads_bulk() {
+            return Ok((op, head.into()));
+        }
+        self.reserve(DECODE_GROWTH * body.len() as u64, "decoding this request")?;
+        Ok((op, decode(body).map_err(malformed)?))
     }
 
     /// The refusal of a request whose transport envelope is too long; the

@@ -42,6 +42,43 @@ pub struct Request {
     pub state: Option<ByteBuf>,
 }
 
+/// A request without its bulk fields (`embeddings`, `env_ids`, `state`),
+/// which MessagePack lets a decoder skip without building them: how a
+/// request is read before its op says whether it needs them.
+#[derive(Debug, Deserialize)]
+pub struct RequestHead {
+    /// Protocol version.
+    pub v: u16,
+    /// The client's id.
+    pub client: String,
+    /// The client's sequence number.
+    pub seq: u64,
+    /// The op's name.
+    pub op: String,
+    /// The run the request is about.
+    #[serde(default)]
+    pub run: Option<String>,
+    /// `open`: the run's config.
+    #[serde(default)]
+    pub config: Option<WireConfig>,
+}
+
+impl From<RequestHead> for Request {
+    fn from(head: RequestHead) -> Self {
+        Request {
+            v: head.v,
+            client: head.client,
+            seq: head.seq,
+            op: head.op,
+            run: head.run,
+            config: head.config,
+            embeddings: None,
+            env_ids: None,
+            state: None,
+        }
+    }
+}
+
 /// The first fields of a request, read leniently so that even a request
 /// that fails to decode in full can be answered with its `seq`.
 #[derive(Debug, Default, Deserialize)]
@@ -103,6 +140,15 @@ impl Op {
     /// The op named `name`, if any.
     pub fn from_name(name: &str) -> Option<Op> {
         Op::ALL.iter().find(|(n, _)| *n == name).map(|&(_, op)| op)
+    }
+
+    /// Whether the op reads a request's bulk fields (`embeddings`,
+    /// `env_ids`, `state`); for the others they are never decoded.
+    pub fn reads_bulk(self) -> bool {
+        matches!(
+            self,
+            Op::Observe | Op::Query | Op::EndEpisodes | Op::ImportState
+        )
     }
 
     /// Whether a retry of this op must get the first reply rather than a

@@ -9,6 +9,7 @@ failure here is the server's abort, never the host's memory.
 import itertools
 import os
 import signal
+import struct
 import subprocess
 import time
 
@@ -281,3 +282,20 @@ def test_many_connections_under_a_low_soft_fd_limit_do_not_take_the_server_down(
         context.term()
         alive(server)
         assert server.logged("open_files=4096")
+
+
+def test_bulk_fields_are_not_decoded_for_ops_that_do_not_read_them(tmp_path):
+    # env_ids were decoded for every op, even ping: a 200 MB array of
+    # one-byte ids became 1.6 GB, and under a 2 GB limit the server aborted.
+    count = 200_000_000
+    head = msgpack.packb({"v": 1, "client": "bulk", "seq": 1, "op": "ping", "env_ids": []})
+    assert head.endswith(b"\x90")
+    request = head[:-1] + b"\xdd" + struct.pack(">I", count) + bytes(count)
+    with limited_server(tmp_path) as server:
+        reply = msgpack.unpackb(raw_as(server.address, request))
+        assert reply["ok"] and reply["server"].startswith("litee-server")
+        # An op that reads env_ids has them counted first, and is refused.
+        observe = request.replace(b"\xa4ping", b"\xacend_episodes", 1)
+        reply = msgpack.unpackb(raw_as(server.address, observe))
+        assert reply["error"]["code"] == "out_of_memory"
+        alive(server)
