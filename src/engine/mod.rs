@@ -109,8 +109,9 @@ impl Engine {
     /// updates its matrix. `env_ids` (one per row) are required in `episode`
     /// scope and checked but unused in `run` scope. On error nothing changes.
     pub fn observe(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
-        let count = self.check_batch(rows, env_ids)?;
-        self.check_traces(rows, env_ids)?;
+        let norms = self.check_batch(rows, env_ids)?;
+        self.check_traces(&norms, env_ids)?;
+        let count = norms.len();
         let total = self.rows.checked_add(count as u64).ok_or(Error::Overflow {
             reason: "the run's row counter would pass 2^64".into(),
         })?;
@@ -225,8 +226,8 @@ impl Engine {
         }
     }
 
-    /// Validates a batch and returns its row count.
-    fn check_batch(&self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<usize> {
+    /// Validates a batch and returns each row's squared norm.
+    fn check_batch(&self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Vec<f64>> {
         let dim = self.config.dim;
         if rows.is_empty() {
             return Err(Error::EmptyBatch);
@@ -245,8 +246,8 @@ impl Engine {
             });
         }
         let limit = MAX_NORM_OVER_RIDGE * self.config.ridge;
-        for (row, phi) in rows.chunks_exact(dim).enumerate() {
-            let norm = squared_norm(phi);
+        let norms: Vec<f64> = rows.chunks_exact(dim).map(squared_norm).collect();
+        for (row, &norm) in norms.iter().enumerate() {
             if !norm.is_finite() || norm > limit {
                 return Err(Error::Overflow {
                     reason: format!(
@@ -256,7 +257,7 @@ impl Engine {
                 });
             }
         }
-        let count = rows.len() / dim;
+        let count = norms.len();
         match (env_ids, self.config.scope) {
             (None, Scope::Episode) => Err(Error::EnvIds(
                 "episode scope needs one env id per row".into(),
@@ -265,19 +266,21 @@ impl Engine {
                 "{} env ids for {count} rows",
                 ids.len()
             ))),
-            _ => Ok(count),
+            _ => Ok(norms),
         }
     }
 
-    /// Checks that observing the batch keeps every matrix's trace within
-    /// [`MAX_TRACE`], summing each matrix's rows in the order it takes them.
-    fn check_traces(&self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<()> {
-        let dim = self.config.dim;
-        let within = |start: f64, members: &mut dyn Iterator<Item = usize>, whose: String| {
+    /// Checks that observing rows of squared norms `norms` keeps every
+    /// matrix's trace within [`MAX_TRACE`], summing each matrix's rows in
+    /// the order it takes them.
+    fn check_traces(&self, norms: &[f64], env_ids: Option<&[u64]>) -> Result<()> {
+        let within = |start: f64, members: &mut dyn Iterator<Item = usize>, env: Option<u64>| {
             let mut trace = start;
             for row in members {
-                trace += squared_norm(&rows[row * dim..(row + 1) * dim]);
+                trace += norms[row];
                 if trace > MAX_TRACE {
+                    let whose =
+                        env.map_or("the run's matrix".into(), |id| format!("env {id}'s matrix"));
                     return Err(Error::Overflow {
                         reason: format!(
                             "row {row} would take the trace of {whose} to {trace:e}, over {MAX_TRACE:e}"
@@ -288,21 +291,14 @@ impl Engine {
             Ok(())
         };
         match &self.matrices {
-            Matrices::Run(cov) => within(
-                cov.trace(),
-                &mut (0..rows.len() / dim),
-                "the run's matrix".into(),
-            ),
+            Matrices::Run(cov) => within(cov.trace(), &mut (0..norms.len()), None),
             Matrices::Episode(envs) => {
                 for (id, members) in group_rows(env_ids.unwrap_or_default()) {
-                    let start = envs
-                        .get(&id)
-                        .map_or_else(|| prior_trace(dim, self.config.ridge), Covariance::trace);
-                    within(
-                        start,
-                        &mut members.into_iter(),
-                        format!("env {id}'s matrix"),
-                    )?;
+                    let start = envs.get(&id).map_or_else(
+                        || prior_trace(self.config.dim, self.config.ridge),
+                        Covariance::trace,
+                    );
+                    within(start, &mut members.into_iter(), Some(id))?;
                 }
                 Ok(())
             }
