@@ -27,10 +27,10 @@ pub enum Error {
     #[error("empty batch: at least one embedding is required")]
     EmptyBatch,
     /// A NaN or infinite value in the batch.
-    #[error("non-finite value {value} at row {row}, column {column}")]
+    #[error("non-finite value {value} at {at}, column {column}")]
     NonFinite {
         /// Row of the first offending value.
-        row: usize,
+        at: At,
         /// Column of the first offending value.
         column: usize,
         /// The value itself (NaN, inf or -inf).
@@ -39,6 +39,9 @@ pub enum Error {
     /// `env_ids` are missing where the scope needs them, or do not match the batch.
     #[error("env ids: {0}")]
     EnvIds(String),
+    /// A rollout whose parts do not fit together (its masks' shapes, no envs).
+    #[error("rollout: {0}")]
+    Rollout(String),
     /// Finite input whose arithmetic would leave float64's range.
     #[error("refused, its arithmetic would overflow: {reason}")]
     Overflow {
@@ -62,9 +65,34 @@ impl Error {
             Error::EmptyBatch => "empty_batch",
             Error::NonFinite { .. } => "non_finite",
             Error::EnvIds(_) => "bad_env_ids",
+            Error::Rollout(_) => "bad_rollout",
             Error::Overflow { .. } => "overflow",
             Error::InvalidState(_) => "invalid_state",
             Error::Encode(_) => "encode_failed",
+        }
+    }
+}
+
+/// Where a refused row is: its index in a batch, or its step and env in a
+/// rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum At {
+    /// Row `i` of a batch.
+    Row(usize),
+    /// Sub-env `env`'s row at step `step` of a rollout.
+    Step {
+        /// The step, from 0.
+        step: usize,
+        /// The sub-env, from 0.
+        env: usize,
+    },
+}
+
+impl std::fmt::Display for At {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            At::Row(row) => write!(f, "row {row}"),
+            At::Step { step, env } => write!(f, "step {step}, env {env}"),
         }
     }
 }

@@ -40,5 +40,5 @@ pub mod state;
 mod python;
 
 pub use config::{Config, Form, Mode, Normalize, Scope, MAX_DIM};
-pub use engine::{Bonuses, Engine, Stats};
-pub use error::{Error, Result};
+pub use engine::{Bonuses, Engine, Flags, FlagsBuf, Rollout, Stats};
+pub use error::{At, Error, Result};

@@ -7,13 +7,15 @@
 
 use std::sync::{Mutex, MutexGuard};
 
-use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{
+    PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArrayDyn, PyUntypedArrayMethods,
+};
 use pyo3::create_exception;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
-use crate::{Bonuses, Config, Engine, Error};
+use crate::{Bonuses, Config, Engine, Error, FlagsBuf, Rollout};
 
 create_exception!(
     _engine,
@@ -40,6 +42,35 @@ impl Rows<'_> {
             Rows::Owned(values) => values,
         }
     }
+}
+
+/// Reads a float32/float64 array of any shape as `f64`, with its shape.
+fn read_values<'py>(array: &Bound<'py, PyAny>) -> PyResult<(Rows<'py>, Vec<usize>)> {
+    if let Ok(array) = array.extract::<PyReadonlyArrayDyn<'py, f64>>() {
+        let shape = array.shape().to_vec();
+        if array.is_c_contiguous() {
+            return Ok((Rows::Borrowed(array), shape));
+        }
+        return Ok((
+            Rows::Owned(array.as_array().iter().copied().collect()),
+            shape,
+        ));
+    }
+    if let Ok(array) = array.extract::<PyReadonlyArrayDyn<'py, f32>>() {
+        let values = array.as_array().iter().map(|&v| f64::from(v)).collect();
+        return Ok((Rows::Owned(values), array.shape().to_vec()));
+    }
+    Err(pyo3::exceptions::PyTypeError::new_err(
+        "embeddings must be a float32 or float64 numpy array",
+    ))
+}
+
+/// A bool array's values, row-major, with its shape.
+fn read_flags(flags: Option<PyReadonlyArrayDyn<'_, bool>>) -> Option<FlagsBuf> {
+    flags.map(|f| FlagsBuf {
+        shape: f.shape().to_vec(),
+        values: f.as_array().iter().copied().collect(),
+    })
 }
 
 /// Reads a `(B, d)` or `(d,)` float32/float64 array, checking its shape.
@@ -125,6 +156,12 @@ impl PyEngine {
     }
 }
 
+type BonusArrays2<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray2<f64>>,
+);
+
 type BonusArrays<'py> = (
     Bound<'py, PyArray1<f64>>,
     Bound<'py, PyArray1<f64>>,
@@ -182,6 +219,37 @@ impl PyEngine {
         env_ids: Option<PyReadonlyArray1<'py, u64>>,
     ) -> PyResult<BonusArrays<'py>> {
         self.run_batch(py, embeddings, env_ids, false)
+    }
+
+    /// Observes a whole (steps, envs, d) rollout as if stepped through;
+    /// returns (variance, bonus, reward) arrays of shape (steps, envs).
+    #[pyo3(signature = (embeddings, observed=None, episode_ends=None, env_ids=None))]
+    fn observe_rollout<'py>(
+        &self,
+        py: Python<'py>,
+        embeddings: &Bound<'py, PyAny>,
+        observed: Option<PyReadonlyArrayDyn<'py, bool>>,
+        episode_ends: Option<PyReadonlyArrayDyn<'py, bool>>,
+        env_ids: Option<PyReadonlyArray1<'py, u64>>,
+    ) -> PyResult<BonusArrays2<'py>> {
+        let (rows, shape) = read_values(embeddings)?;
+        let (observed, episode_ends) = (read_flags(observed), read_flags(episode_ends));
+        let ids = env_ids.as_ref().map(|ids| ids.as_slice()).transpose()?;
+        let rollout = Rollout {
+            shape: &shape,
+            rows: rows.as_slice(),
+            observed: observed.as_ref().map(FlagsBuf::as_flags),
+            episode_ends: episode_ends.as_ref().map(FlagsBuf::as_flags),
+            env_ids: ids,
+        };
+        let result = py.detach(|| self.lock().observe_rollout(&rollout));
+        let out = result.map_err(to_py_err)?;
+        let grid = [shape[0], shape[1]];
+        Ok((
+            PyArray1::from_vec(py, out.variance).reshape(grid)?,
+            PyArray1::from_vec(py, out.bonus).reshape(grid)?,
+            PyArray1::from_vec(py, out.reward).reshape(grid)?,
+        ))
     }
 
     /// Ends the episodes of these env ids (`episode` scope).

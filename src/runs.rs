@@ -2,7 +2,8 @@
 //!
 //! A run is named by its client. [`Runs::open`] creates it with a config or
 //! attaches to it when it exists with the same config; every refusal is a
-//! typed [`RunError`] raised before anything changes.
+//! typed [`RunError`] raised before anything changes. Beside each engine the
+//! registry keeps the run's [`Book`]: what its snapshots need to know.
 
 use std::collections::BTreeMap;
 use std::io;
@@ -94,10 +95,45 @@ impl RunError {
     }
 }
 
+/// What a host keeps beside a run's engine, for its snapshots.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Book {
+    /// Changed since its last snapshot: set by every mutable access.
+    pub dirty: bool,
+    /// Its row count at its last snapshot.
+    pub rows_at_snapshot: u64,
+    /// Batches this process observed into it.
+    pub batches: u64,
+}
+
+impl Book {
+    /// The book of a run just read back from its snapshot.
+    pub fn restored(engine: &Engine) -> Self {
+        Book {
+            rows_at_snapshot: engine.stats().rows,
+            ..Book::default()
+        }
+    }
+
+    /// The book of a run not yet snapshotted.
+    pub fn unsaved() -> Self {
+        Book {
+            dirty: true,
+            ..Book::default()
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Run {
+    engine: Engine,
+    book: Book,
+}
+
 /// The runs a host keeps, by name.
 #[derive(Debug, Default)]
 pub struct Runs {
-    runs: BTreeMap<String, Engine>,
+    runs: BTreeMap<String, Run>,
     limits: Limits,
 }
 
@@ -116,7 +152,7 @@ impl Runs {
         if !valid_run_name(name) {
             return Err(RunError::BadName(name.to_string()));
         }
-        if let Some(existing) = self.runs.get(name) {
+        if let Some(existing) = self.runs.get(name).map(|run| &run.engine) {
             if *existing.config() == config {
                 return Ok(Opened::Attached);
             }
@@ -128,19 +164,27 @@ impl Runs {
         }
         config.validate()?;
         self.check_room(&config)?;
-        self.runs.insert(name.to_string(), Engine::new(config)?);
+        let engine = Engine::new(config)?;
+        self.runs.insert(
+            name.to_string(),
+            Run {
+                engine,
+                book: Book::unsaved(),
+            },
+        );
         Ok(Opened::Created)
     }
 
-    /// Adds a run read back from a snapshot, under the same limits as `open`.
-    pub fn insert(&mut self, name: &str, engine: Engine) -> Result<(), RunError> {
+    /// Adds or replaces run `name` (read back from a snapshot, or imported),
+    /// under the same limits as `open`.
+    pub fn insert(&mut self, name: &str, engine: Engine, book: Book) -> Result<(), RunError> {
         if !valid_run_name(name) {
             return Err(RunError::BadName(name.to_string()));
         }
         if !self.runs.contains_key(name) {
             self.check_room(engine.config())?;
         }
-        self.runs.insert(name.to_string(), engine);
+        self.runs.insert(name.to_string(), Run { engine, book });
         Ok(())
     }
 
@@ -157,24 +201,63 @@ impl Runs {
         Ok(())
     }
 
-    /// Run `name`.
-    pub fn get(&self, name: &str) -> Result<&Engine, RunError> {
+    fn run(&self, name: &str) -> Result<&Run, RunError> {
         self.runs
             .get(name)
             .ok_or_else(|| RunError::UnknownRun(name.to_string()))
     }
 
-    /// Run `name`, to update.
-    pub fn get_mut(&mut self, name: &str) -> Result<&mut Engine, RunError> {
+    fn run_mut(&mut self, name: &str) -> Result<&mut Run, RunError> {
         self.runs
             .get_mut(name)
             .ok_or_else(|| RunError::UnknownRun(name.to_string()))
     }
 
-    /// Removes run `name` and returns it.
+    /// Run `name`.
+    pub fn get(&self, name: &str) -> Result<&Engine, RunError> {
+        self.run(name).map(|run| &run.engine)
+    }
+
+    /// Run `name`, to update: from now on it counts as changed.
+    pub fn get_mut(&mut self, name: &str) -> Result<&mut Engine, RunError> {
+        let run = self.run_mut(name)?;
+        run.book.dirty = true;
+        Ok(&mut run.engine)
+    }
+
+    /// Run `name`'s book.
+    pub fn book(&self, name: &str) -> Result<&Book, RunError> {
+        self.run(name).map(|run| &run.book)
+    }
+
+    /// Counts a batch observed into run `name`.
+    pub fn count_batch(&mut self, name: &str) -> Result<(), RunError> {
+        self.run_mut(name)?.book.batches += 1;
+        Ok(())
+    }
+
+    /// Records that run `name` was snapshotted at `rows` rows.
+    pub fn saved(&mut self, name: &str, rows: u64) -> Result<(), RunError> {
+        let book = &mut self.run_mut(name)?.book;
+        book.dirty = false;
+        book.rows_at_snapshot = rows;
+        Ok(())
+    }
+
+    /// The runs changed since their last snapshot, in name order.
+    pub fn changed(&self) -> Vec<String> {
+        self.runs
+            .iter()
+            .filter(|(_, run)| run.book.dirty)
+            .map(|(name, _)| name.clone())
+            .collect()
+    }
+
+    /// Removes run `name` and returns its engine.
     pub fn close(&mut self, name: &str) -> Result<Engine, RunError> {
         self.runs
             .remove(name)
+            .map(|run| run.engine)
             .ok_or_else(|| RunError::UnknownRun(name.to_string()))
     }
 
@@ -195,8 +278,8 @@ impl Runs {
 
     /// Snapshots every run into `dir` (see [`snapshot::write`]).
     pub fn save_all(&self, dir: &Path) -> io::Result<usize> {
-        for (name, engine) in &self.runs {
-            snapshot::write(dir, name, engine)?;
+        for (name, run) in &self.runs {
+            snapshot::write(dir, name, &run.engine)?;
         }
         Ok(self.runs.len())
     }
@@ -281,7 +364,8 @@ mod tests {
         assert_eq!(runs.save_all(&dir).unwrap(), 2);
         let mut back = Runs::default();
         for (name, engine) in snapshot::restore(&dir).unwrap().runs {
-            back.insert(&name, engine).unwrap();
+            let book = Book::restored(&engine);
+            back.insert(&name, engine, book).unwrap();
         }
         assert_eq!(back.names().collect::<Vec<_>>(), ["x", "y"]);
         assert_eq!(back.get("x").unwrap(), runs.get("x").unwrap());

@@ -1,6 +1,6 @@
 //! Property tests of the engine's contract-level guarantees.
 
-use litee::{Config, Engine, Error, Mode, Normalize, Scope};
+use litee::{At, Config, Engine, Error, Flags, Mode, Normalize, Rollout, Scope};
 use proptest::prelude::*;
 
 fn config(dim: usize, ts: bool, episode: bool) -> Config {
@@ -49,6 +49,107 @@ proptest! {
         }
     }
 
+    /// A rollout observed whole gives every row the bits stepping through
+    /// it gives (observe each step's observed rows, then end the episodes
+    /// that step ended), and leaves the run in the same state.
+    #[test]
+    fn a_rollout_equals_stepping_through_it(
+        dim in 1usize..6,
+        ts: bool,
+        episode: bool,
+        std: bool,
+        steps in 1usize..25,
+        envs in 1usize..4,
+        seed in any::<u64>(),
+    ) {
+        let cfg = Config {
+            normalize: if std { Normalize::Std } else { Normalize::None },
+            ..config(dim, ts, episode)
+        };
+        let mut rng = seed;
+        let mut next = move || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (rng >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let size = steps * envs;
+        let rows: Vec<f64> = (0..size * dim).map(|_| next() * 4.0 - 2.0).collect();
+        let observed: Vec<bool> = (0..size).map(|_| next() > 0.15).collect();
+        let ends: Vec<bool> = (0..size).map(|_| next() > 0.8).collect();
+        let ids: Vec<u64> = (0..envs as u64).map(|n| 3 * n + 5).collect();
+
+        let mut whole = Engine::new(cfg.clone()).unwrap();
+        let got = whole.observe_rollout(&Rollout {
+            shape: &[steps, envs, dim],
+            rows: &rows,
+            observed: Some(Flags { shape: &[steps, envs], values: &observed }),
+            episode_ends: Some(Flags { shape: &[steps, envs], values: &ends }),
+            env_ids: Some(&ids),
+        }).unwrap();
+
+        let mut stepped = Engine::new(cfg).unwrap();
+        for t in 0..steps {
+            let seen: Vec<usize> = (0..envs).filter(|&n| observed[t * envs + n]).collect();
+            if seen.is_empty() {
+                continue;
+            }
+            let step_rows: Vec<f64> = seen.iter()
+                .flat_map(|&n| rows[(t * envs + n) * dim..(t * envs + n + 1) * dim].iter().copied())
+                .collect();
+            let step_ids: Vec<u64> = seen.iter().map(|&n| ids[n]).collect();
+            let out = stepped.observe(&step_rows, Some(&step_ids)).unwrap();
+            for (k, &n) in seen.iter().enumerate() {
+                prop_assert_eq!(out.variance[k].to_bits(), got.variance[t * envs + n].to_bits());
+                prop_assert_eq!(out.bonus[k].to_bits(), got.bonus[t * envs + n].to_bits());
+                prop_assert_eq!(out.reward[k].to_bits(), got.reward[t * envs + n].to_bits());
+            }
+            let done: Vec<u64> = seen.iter().filter(|&&n| ends[t * envs + n]).map(|&n| ids[n]).collect();
+            stepped.end_episodes(&done);
+        }
+        for i in (0..size).filter(|&i| !observed[i]) {
+            prop_assert_eq!((got.variance[i], got.bonus[i], got.reward[i]), (0.0, 0.0, 0.0));
+        }
+        prop_assert_eq!(whole.export().unwrap(), stepped.export().unwrap());
+        let probe = vec![0.25; 3 * dim];
+        let probe_ids = [ids[0], ids[envs - 1], 99];
+        prop_assert_eq!(whole.observe(&probe, Some(&probe_ids)).unwrap(), stepped.observe(&probe, Some(&probe_ids)).unwrap());
+    }
+
+    /// A rollout refused anywhere, even in its last step, changes nothing.
+    #[test]
+    fn a_refused_rollout_changes_nothing(
+        episode: bool,
+        std: bool,
+        history in batch(4, 40),
+        bad_step in 0usize..10,
+        bad_env in 0usize..2,
+        bad_value in prop::sample::select(vec![f64::NAN, f64::INFINITY, 1e300]),
+    ) {
+        let cfg = Config {
+            normalize: if std { Normalize::Std } else { Normalize::None },
+            ..config(4, true, episode)
+        };
+        let mut engine = Engine::new(cfg).unwrap();
+        engine.observe(&history.0, Some(&history.1)).unwrap();
+        let before = engine.export().unwrap();
+        let mut rows = vec![0.5; 10 * 2 * 4];
+        rows[(bad_step * 2 + bad_env) * 4 + 1] = bad_value;
+        let ends: Vec<bool> = (0..20).map(|i| i % 3 == 0).collect();
+        let refused = engine.observe_rollout(&Rollout {
+            shape: &[10, 2, 4],
+            rows: &rows,
+            observed: None,
+            episode_ends: Some(Flags { shape: &[10, 2], values: &ends }),
+            env_ids: None,
+        }).unwrap_err();
+        let at = At::Step { step: bad_step, env: bad_env };
+        match refused {
+            Error::NonFinite { at: where_, column: 1, .. } => prop_assert_eq!(where_, at),
+            Error::Overflow { reason } => prop_assert!(reason.starts_with(&at.to_string()), "{}", reason),
+            other => prop_assert!(false, "unexpected {:?}", other),
+        }
+        prop_assert_eq!(engine.export().unwrap(), before);
+    }
+
     /// Export then import continues bit-identically, with every part of the
     /// state (pending rows, per-env matrices, moments, streams) restored.
     #[test]
@@ -87,7 +188,7 @@ proptest! {
         let ids = [0u64; 5];
         let non_finite = engine.observe(&rows, Some(&ids)).unwrap_err();
         prop_assert!(
-            matches!(non_finite, Error::NonFinite { row, column, .. } if row == bad_row && column == bad_col),
+            matches!(non_finite, Error::NonFinite { at: At::Row(row), column, .. } if row == bad_row && column == bad_col),
             "{:?}", non_finite
         );
         prop_assert_eq!(engine.observe(&rows[..7], Some(&ids)).unwrap_err().code(), "wrong_dim");
@@ -158,4 +259,116 @@ fn bad_configs_name_the_field() {
         err.to_string(),
         "invalid config: scope must be one of run, episode, got \"sideways\""
     );
+}
+
+#[test]
+fn a_rollout_with_bad_parts_names_them_and_changes_nothing() {
+    let mut engine = Engine::new(Config::new(3)).unwrap();
+    engine.observe(&[1.0, 0.0, 0.0], None).unwrap();
+    let before = engine.export().unwrap();
+    let rows = vec![0.1; 4 * 2 * 3];
+    let flags = vec![true; 8];
+    let rollout = Rollout {
+        shape: &[4, 2, 3],
+        rows: &rows,
+        observed: None,
+        episode_ends: None,
+        env_ids: None,
+    };
+    let cases = [
+        (
+            Rollout { shape: &[8, 3], ..rollout },
+            "rollout: embeddings must be a (steps, envs, dim) array, got 2 dimensions",
+        ),
+        (
+            Rollout { shape: &[4, 3, 2], ..rollout },
+            "wrong embedding length: expected rows of 3 values, got 2",
+        ),
+        (
+            Rollout { shape: &[4, 3, 3], ..rollout },
+            "rollout: shape (4, 3, 3) does not match 24 values",
+        ),
+        (
+            Rollout {
+                observed: Some(Flags { shape: &[2, 4], values: &flags }),
+                ..rollout
+            },
+            "rollout: observed must have the rollout's shape (steps, envs) = (4, 2), got [2, 4]",
+        ),
+        (
+            Rollout {
+                episode_ends: Some(Flags { shape: &[4, 2], values: &flags[..5] }),
+                ..rollout
+            },
+            "rollout: episode_ends must have the rollout's shape (steps, envs) = (4, 2), got [4, 2]",
+        ),
+        (
+            Rollout { env_ids: Some(&[0, 1, 2]), ..rollout },
+            "env ids: need one per sub-env (2), got 3",
+        ),
+        (
+            Rollout { shape: &[0, 2, 3], rows: &[], ..rollout },
+            "empty batch: at least one embedding is required",
+        ),
+    ];
+    for (bad, message) in cases {
+        assert_eq!(
+            engine.observe_rollout(&bad).unwrap_err().to_string(),
+            message
+        );
+        assert_eq!(engine.export().unwrap(), before);
+    }
+    let nothing = vec![false; 8];
+    let unobserved = engine
+        .observe_rollout(&Rollout {
+            observed: Some(Flags {
+                shape: &[4, 2],
+                values: &nothing,
+            }),
+            ..rollout
+        })
+        .unwrap();
+    assert_eq!(unobserved.reward, vec![0.0; 8]);
+    assert_eq!(engine.export().unwrap(), before);
+}
+
+#[test]
+fn a_rollout_that_would_overflow_a_trace_late_is_refused_whole() {
+    // Each row's norm is within bounds, but 12 of them pass MAX_TRACE in
+    // run scope; in episode scope the episode end at step 9 resets env 0's
+    // trace, so the same rows fit.
+    let big = (litee::engine::MAX_TRACE / 11.5).sqrt();
+    let mut rows = vec![0.0; 20 * 2];
+    for step in 0..20 {
+        rows[step * 2] = big;
+    }
+    let mut ends = vec![false; 20];
+    ends[9] = true;
+    let rollout = Rollout {
+        shape: &[20, 1, 2],
+        rows: &rows,
+        observed: None,
+        episode_ends: Some(Flags {
+            shape: &[20, 1],
+            values: &ends,
+        }),
+        env_ids: None,
+    };
+    let ridge = Config {
+        ridge: 1e250,
+        ..Config::new(2)
+    };
+    let mut run = Engine::new(ridge.clone()).unwrap();
+    let before = run.export().unwrap();
+    let refused = run.observe_rollout(&rollout).unwrap_err();
+    assert_eq!(refused.code(), "overflow");
+    assert!(refused.to_string().contains("step 11, env 0"), "{refused}");
+    assert_eq!(run.export().unwrap(), before);
+    let mut episodic = Engine::new(Config {
+        scope: Scope::Episode,
+        ..ridge
+    })
+    .unwrap();
+    let out = episodic.observe_rollout(&rollout).unwrap();
+    assert!(out.reward.iter().all(|r| r.is_finite()));
 }

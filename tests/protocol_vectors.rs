@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use litee::service::protocol::{
-    decode, encode, Embeddings, Reply, Request, WireConfig, PROTOCOL_VERSION,
+    decode, encode, Embeddings, Reply, Request, WireConfig, WireFlags, PROTOCOL_VERSION,
 };
 use litee::service::{Service, Settings};
 use litee::{Config, Engine};
@@ -82,6 +82,8 @@ fn request(client: &str, seq: u64, op: &str) -> Request {
         embeddings: None,
         env_ids: None,
         state: None,
+        observed: None,
+        episode_ends: None,
     }
 }
 
@@ -93,6 +95,9 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ..Config::new(3)
     });
     let rows = [1.0_f32, 0.0, 0.5, 0.0, 2.0, -1.0];
+    let rollout = [
+        0.5_f32, 0.5, 0.0, 0.0, 1.0, 1.0, 9.0, 9.0, 9.0, -1.0, 0.0, 0.25,
+    ];
     let mut exported = Engine::new(Config::new(2)).expect("config");
     exported.observe(&[1.0, 2.0], None).expect("row");
 
@@ -245,6 +250,20 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
             Request {
                 v: 99,
                 ..request("c1", 15, "ping")
+            },
+        ),
+        (
+            "observe-rollout",
+            "a rollout of 2 steps x 2 envs (ids 4, 5) as f32: env 0's row at step 1 is no transition, env 1's episode ends at step 0",
+            Request {
+                embeddings: Some(Embeddings {
+                    shape: vec![2, 2, 3],
+                    ..Embeddings::from_f32(&rollout, 3)
+                }),
+                env_ids: Some(vec![4, 5]),
+                observed: Some(WireFlags::new(&[true, true, false, true], &[2, 2])),
+                episode_ends: Some(WireFlags::new(&[false, true, false, false], &[2, 2])),
+                ..request("c1", 16, "observe_rollout")
             },
         ),
     ];

@@ -66,6 +66,8 @@ fn answers_a_ping_over_tcp_and_stops_on_sigterm() {
         embeddings: None,
         env_ids: None,
         state: None,
+        observed: None,
+        episode_ends: None,
     };
     socket.send(encode(&ping).unwrap(), 0).unwrap();
     let reply: Reply = decode(&socket.recv_bytes(0).unwrap()).unwrap();

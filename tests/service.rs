@@ -17,6 +17,8 @@ fn request(seq: u64, op: &str) -> Request {
         embeddings: None,
         env_ids: None,
         state: None,
+        observed: None,
+        episode_ends: None,
     }
 }
 

@@ -31,3 +31,8 @@ def as_ids(env_ids: Any) -> np.ndarray | None:
     if ids.size and ids.min() < 0:
         raise _engine.LiteeError(f"env ids: must be >= 0, got {int(ids.min())}")
     return np.ascontiguousarray(ids, dtype=np.uint64)
+
+
+def as_flags(flags: Any) -> np.ndarray | None:
+    """Per-row flags as a bool array (None stays None); the engine checks the shape."""
+    return None if flags is None else np.asarray(flags, dtype=bool)

@@ -7,8 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from litee import _engine
-from litee._arrays import as_ids, as_rows
-from litee._rollout import observe_rollout
+from litee._arrays import as_flags, as_ids, as_rows
 
 
 class Bonuses(NamedTuple):
@@ -133,7 +132,8 @@ class Bonus:
         For on-policy agents, which learn only once the rollout is complete:
         one engine call (one request, with a server) per rollout instead of
         one per step, with results bit-identical to a `VectorLiteeBonus`
-        stepping through the same transitions.
+        stepping through the same transitions, and the run left in the same
+        state.
 
         Args:
             embeddings: (steps, envs, d); row [t, n] embeds the next
@@ -147,12 +147,13 @@ class Bonus:
             env_ids: (envs,) ids of the sub-envs; default 0 .. envs-1.
 
         Returns `Bonuses` of shape (steps, envs), zero where not observed.
-        In "episode" scope the rollout takes one call per stretch between
-        episode ends; with normalize="std" one call per step, because the
-        running std is merged once per call. Invalid input raises
-        `litee.LiteeError` and changes nothing.
+        The whole rollout is checked before any of it is applied: invalid
+        input raises `litee.LiteeError` and changes nothing. On a server it
+        is one request, so the server's --max-batch and --max-work bound
+        steps x envs.
         """
-        return Bonuses(*observe_rollout(self, embeddings, observed, episode_ends, env_ids))
+        flags = as_flags(observed), as_flags(episode_ends)
+        return Bonuses(*self._engine.observe_rollout(as_rows(embeddings), *flags, as_ids(env_ids)))
 
     def query(self, embeddings: Any, env_ids: Any = None) -> Bonuses:
         """Bonuses against the current state, each row on its own; changes nothing."""

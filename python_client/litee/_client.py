@@ -34,7 +34,7 @@ def encode_config(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def encode_embeddings(embeddings: np.ndarray) -> dict[str, Any]:
-    """A (B, d) or (d,) float32/float64 array as the protocol's embeddings map."""
+    """A float32/float64 array as the protocol's embeddings map; (d,) is sent as (1, d)."""
     rows = embeddings.reshape(1, -1) if embeddings.ndim == 1 else embeddings
     dtype = "<f4" if rows.dtype == np.float32 else "<f8"
     data = np.ascontiguousarray(rows, dtype=dtype)
@@ -43,10 +43,17 @@ def encode_embeddings(embeddings: np.ndarray) -> dict[str, Any]:
     return {"dtype": "f32" if dtype == "<f4" else "f64", "shape": list(data.shape), "data": flat}
 
 
+def encode_flags(flags: np.ndarray | None) -> dict[str, Any] | None:
+    """A bool array as the protocol's flags map (one byte per row), or None."""
+    if flags is None:
+        return None
+    return {"shape": list(flags.shape), "data": np.ascontiguousarray(flags, dtype=np.uint8).tobytes()}
+
+
 def encode_request(client: str, seq: int, op: str, **fields: Any) -> bytes:
     """One request's bytes: the header, then the op's fields in the protocol's order."""
     message: dict[str, Any] = {"v": PROTOCOL_VERSION, "client": client, "seq": seq, "op": op}
-    for name in ("run", "config", "embeddings", "env_ids", "state"):
+    for name in ("run", "config", "embeddings", "env_ids", "state", "observed", "episode_ends"):
         if fields.get(name) is not None:
             message[name] = fields[name]
     return msgpack.packb(message, use_bin_type=True)
@@ -155,6 +162,23 @@ class RemoteEngine:
             raise LiteeError(f"embeddings must be 1-D (d,) or 2-D (B, d), got {embeddings.ndim} dimensions")
         ids = None if env_ids is None else env_ids.tolist()
         return decode_arrays(self.call(op, embeddings=encode_embeddings(embeddings), env_ids=ids))
+
+    def observe_rollout(
+        self,
+        embeddings: np.ndarray,
+        observed: np.ndarray | None = None,
+        episode_ends: np.ndarray | None = None,
+        env_ids: np.ndarray | None = None,
+    ):
+        reply = self.call(
+            "observe_rollout",
+            embeddings=encode_embeddings(embeddings),
+            env_ids=None if env_ids is None else env_ids.tolist(),
+            observed=encode_flags(observed),
+            episode_ends=encode_flags(episode_ends),
+        )
+        # The server accepted it, so the embeddings are (steps, envs, d).
+        return tuple(values.reshape(embeddings.shape[:2]) for values in decode_arrays(reply))
 
     def end_episodes(self, env_ids: np.ndarray) -> None:
         self.call("end_episodes", env_ids=env_ids.tolist())

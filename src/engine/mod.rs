@@ -7,6 +7,7 @@
 mod covariance;
 mod kernels;
 mod moments;
+mod rollout;
 mod stream;
 
 use std::collections::BTreeMap;
@@ -18,10 +19,11 @@ pub use covariance::{
     CANCELLATION_GUARD, MAX_NORM_OVER_RIDGE, MAX_TRACE,
 };
 pub use moments::RunningMoments;
+pub use rollout::{sides as rollout_sides, Flags, FlagsBuf, Rollout};
 pub use stream::NormalStream;
 
 use crate::config::{Config, Form, Mode, Normalize, Scope};
-use crate::error::{Error, Result};
+use crate::error::{At, Error, Result};
 
 /// Bytes a run holds besides its matrices (config, moments, streams), rounded up.
 const RUN_BYTES: u64 = 1024;
@@ -111,11 +113,17 @@ impl Engine {
     pub fn observe(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
         let norms = self.check_batch(rows, env_ids)?;
         self.check_traces(&norms, env_ids)?;
-        let count = norms.len();
-        let total = self.rows.checked_add(count as u64).ok_or(Error::Overflow {
-            reason: "the run's row counter would pass 2^64".into(),
-        })?;
+        self.check_row_count(norms.len())?;
+        Ok(self.apply(rows, env_ids, &[norms.len()]))
+    }
+
+    /// Observes rows that passed every check: it cannot fail. The rows are
+    /// the calls of `calls` rows each, back to back, all with `normalize`
+    /// `none` when there are several: each call merges its bonuses into the
+    /// moments, and the last is the last batch.
+    fn apply(&mut self, rows: &[f64], env_ids: Option<&[u64]>, calls: &[usize]) -> Bonuses {
         let (dim, ridge) = (self.config.dim, self.config.ridge);
+        let count = rows.len() / dim;
         let variance = match &mut self.matrices {
             Matrices::Run(cov) => {
                 let mut variance = Vec::with_capacity(count);
@@ -134,15 +142,20 @@ impl Engine {
             }
         };
         let bonus = self.raw_bonuses(&variance, Stream::Observe);
-        self.moments.update(&bonus);
+        let mut start = 0;
+        for &size in calls {
+            self.moments.update(&bonus[start..start + size]);
+            start += size;
+        }
         let reward = self.rewards(&bonus);
-        self.rows = total;
-        self.last = LastBatch::of(&bonus, &reward);
-        Ok(Bonuses {
+        self.rows += count as u64;
+        let last = count - calls.last().copied().unwrap_or(count);
+        self.last = LastBatch::of(&bonus[last..], &reward[last..]);
+        Bonuses {
             variance,
             bonus,
             reward,
-        })
+        }
     }
 
     /// Computes the batch's bonuses against the current state, each row on
@@ -238,25 +251,7 @@ impl Engine {
                 got: rows.len(),
             });
         }
-        if let Some(i) = rows.iter().position(|v| !v.is_finite()) {
-            return Err(Error::NonFinite {
-                row: i / dim,
-                column: i % dim,
-                value: rows[i],
-            });
-        }
-        let limit = MAX_NORM_OVER_RIDGE * self.config.ridge;
-        let norms: Vec<f64> = rows.chunks_exact(dim).map(squared_norm).collect();
-        for (row, &norm) in norms.iter().enumerate() {
-            if !norm.is_finite() || norm > limit {
-                return Err(Error::Overflow {
-                    reason: format!(
-                        "row {row} has squared norm {norm:e}, over {MAX_NORM_OVER_RIDGE:e} x ridge ({:e})",
-                        self.config.ridge
-                    ),
-                });
-            }
-        }
+        let norms = self.check_rows(rows, At::Row)?;
         let count = norms.len();
         match (env_ids, self.config.scope) {
             (None, Scope::Episode) => Err(Error::EnvIds(
@@ -267,6 +262,43 @@ impl Engine {
                 ids.len()
             ))),
             _ => Ok(norms),
+        }
+    }
+
+    /// Checks that `rows` are finite and within the norm bound, naming a
+    /// refused row by `at(index)`; returns each row's squared norm.
+    fn check_rows(&self, rows: &[f64], at: impl Fn(usize) -> At) -> Result<Vec<f64>> {
+        let dim = self.config.dim;
+        if let Some(i) = rows.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                at: at(i / dim),
+                column: i % dim,
+                value: rows[i],
+            });
+        }
+        let limit = MAX_NORM_OVER_RIDGE * self.config.ridge;
+        let norms: Vec<f64> = rows.chunks_exact(dim).map(squared_norm).collect();
+        for (row, &norm) in norms.iter().enumerate() {
+            if !norm.is_finite() || norm > limit {
+                return Err(Error::Overflow {
+                    reason: format!(
+                        "{} has squared norm {norm:e}, over {MAX_NORM_OVER_RIDGE:e} x ridge ({:e})",
+                        at(row),
+                        self.config.ridge
+                    ),
+                });
+            }
+        }
+        Ok(norms)
+    }
+
+    /// Checks that the run's row counter can take `count` more rows.
+    fn check_row_count(&self, count: usize) -> Result<()> {
+        match self.rows.checked_add(count as u64) {
+            Some(_) => Ok(()),
+            None => Err(Error::Overflow {
+                reason: "the run's row counter would pass 2^64".into(),
+            }),
         }
     }
 

@@ -2,10 +2,12 @@
 //! snapshots, answering encoded requests with encoded replies. It knows
 //! nothing of sockets; the ZeroMQ transport (`server`) feeds it bytes.
 
+mod error;
 pub mod protocol;
 pub mod replay;
 
-use std::collections::BTreeMap;
+pub use error::Refusal;
+
 use std::io;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -14,9 +16,9 @@ use serde_bytes::ByteBuf;
 use tracing::{debug, error, info, warn};
 
 use crate::config::Scope;
-use crate::engine::Engine;
+use crate::engine::{rollout_sides, Bonuses, Engine, FlagsBuf, Rollout};
 use crate::error::quoted;
-use crate::runs::{Limits, Opened, RunError, Runs};
+use crate::runs::{Book, Limits, Opened, RunError, Runs};
 use crate::snapshot;
 use protocol::{
     decode, encode, f64_bytes, Header, Op, Reply, Request, RequestHead, RunInfo, WireConfig,
@@ -112,43 +114,11 @@ impl Default for Settings {
     }
 }
 
-/// A refused request: a stable code and a message for people.
-#[derive(Debug, Clone, PartialEq)]
-struct Refusal {
-    code: &'static str,
-    message: String,
-}
-
-impl Refusal {
-    fn new(code: &'static str, message: impl Into<String>) -> Self {
-        Refusal {
-            code,
-            message: message.into(),
-        }
-    }
-}
-
-impl From<RunError> for Refusal {
-    fn from(e: RunError) -> Self {
-        Refusal::new(e.code(), e.to_string())
-    }
-}
-
-impl From<crate::Error> for Refusal {
-    fn from(e: crate::Error) -> Self {
-        Refusal::new(e.code(), e.to_string())
-    }
-}
-
-/// Book-keeping beside each run's engine.
-#[derive(Debug, Default)]
-struct RunMeta {
-    /// Changed since its last snapshot.
-    dirty: bool,
-    /// Its row count at the last snapshot.
-    rows_at_snapshot: u64,
-    /// `observe` requests applied by this process.
-    batches: u64,
+/// What a batch is for: a query, or an observe with its env ids.
+#[derive(Clone, Copy)]
+enum Use<'a> {
+    Query,
+    Observe(Option<&'a [u64]>),
 }
 
 /// Runs, their snapshots and the retry cache, behind one request handler.
@@ -156,7 +126,6 @@ struct RunMeta {
 pub struct Service {
     settings: Settings,
     runs: Runs,
-    meta: BTreeMap<String, RunMeta>,
     replies: ReplayCache,
     last_periodic: Instant,
 }
@@ -168,7 +137,6 @@ impl Service {
     pub fn new(settings: Settings) -> io::Result<Self> {
         let mut service = Service {
             runs: Runs::new(settings.limits),
-            meta: BTreeMap::new(),
             replies: ReplayCache::new(settings.replay),
             last_periodic: Instant::now(),
             settings,
@@ -184,26 +152,18 @@ impl Service {
             }
             for (name, engine) in restored.runs {
                 let rows = engine.stats().rows;
+                let book = Book::restored(&engine);
                 let admitted = service
                     .check_imported(&engine, 0)
-                    .map_err(|r| r.message)
+                    .map_err(|r| r.to_string())
                     .and_then(|()| {
                         service
                             .runs
-                            .insert(&name, engine)
+                            .insert(&name, engine, book)
                             .map_err(|e| e.to_string())
                     });
                 match admitted {
-                    Ok(()) => {
-                        info!(run = %name, rows, "run restored");
-                        service.meta.insert(
-                            name,
-                            RunMeta {
-                                rows_at_snapshot: rows,
-                                ..RunMeta::default()
-                            },
-                        );
-                    }
+                    Ok(()) => info!(run = %name, rows, "run restored"),
                     Err(e) => {
                         // Renamed so that a new run of the same name cannot overwrite it.
                         let kept =
@@ -222,16 +182,12 @@ impl Service {
     pub fn handle(&mut self, body: &[u8]) -> Vec<u8> {
         let header: Result<Header, String> = decode(body);
         let seq = header.as_ref().ok().and_then(|h| h.seq);
-        let refuse = |r: Refusal| encode_reply(&Reply::error(seq, r.code, r.message));
+        let refuse = |r: Refusal| encode_reply(&Reply::error(seq, r.code(), r.to_string()));
         if body.len() > self.settings.max_message_bytes {
-            return refuse(Refusal::new(
-                "message_too_large",
-                format!(
-                    "request of {} bytes is over this server's limit of {}",
-                    body.len(),
-                    self.settings.max_message_bytes
-                ),
-            ));
+            return refuse(Refusal::MessageTooLarge {
+                size: body.len(),
+                limit: self.settings.max_message_bytes,
+            });
         }
         let (client, seq) = match check_header(header) {
             Ok(identity) => identity,
@@ -243,14 +199,7 @@ impl Service {
                 debug!(client = %quoted(&client), seq, "retry answered with its first reply");
                 return reply.to_vec();
             }
-            Lookup::Stale(latest) => {
-                return refuse(Refusal::new(
-                    "stale_seq",
-                    format!(
-                    "seq {seq} is older than this client's latest request ({latest}); not applied"
-                ),
-                ))
-            }
+            Lookup::Stale(latest) => return refuse(Refusal::StaleSeq { seq, latest }),
             Lookup::New => {}
         }
         let (op, request) = match self.decode_request(body) {
@@ -263,20 +212,16 @@ impl Service {
                 .make_room(&client, reply_estimate(&request), now)
         {
             let limits = self.settings.replay;
-            return refuse(Refusal::new(
-                "replay_cache_full",
-                format!(
-                    "this server keeps the latest reply of up to {} clients in {} bytes for retries, and none has been idle for {} s; retry later, or reuse this process's client id",
-                    limits.max_clients,
-                    limits.max_bytes,
-                    limits.keep_for.as_secs()
-                ),
-            ));
+            return refuse(Refusal::ReplayCacheFull {
+                max_clients: limits.max_clients,
+                max_bytes: limits.max_bytes,
+                keep_for: limits.keep_for.as_secs(),
+            });
         }
         let reply = match self.apply(op, &request) {
             Ok(reply) => encode_reply(&reply),
             Err(r) => {
-                debug!(client = %quoted(&client), seq, op = %request.op, code = r.code, "refused");
+                debug!(client = %quoted(&client), seq, op = %request.op, code = r.code(), "refused");
                 refuse(r)
             }
         };
@@ -289,18 +234,10 @@ impl Service {
     /// The request's op and fields; the bulk fields are decoded only for the
     /// ops that read them, once the memory budget has room for them.
     fn decode_request(&self, body: &[u8]) -> Result<(Op, Request), Refusal> {
-        let malformed = |e: String| Refusal::new("bad_request", format!("malformed request: {e}"));
+        let malformed = |e: String| Refusal::BadRequest(format!("malformed request: {e}"));
         let head: RequestHead = decode(body).map_err(malformed)?;
         let Some(op) = Op::from_name(&head.op) else {
-            let known: Vec<&str> = Op::ALL.iter().map(|(name, _)| *name).collect();
-            return Err(Refusal::new(
-                "unknown_op",
-                format!(
-                    "unknown op {}; known: {}",
-                    quoted(&head.op),
-                    known.join(", ")
-                ),
-            ));
+            return Err(Refusal::UnknownOp(head.op));
         };
         if !op.reads_bulk() {
             return Ok((op, head.into()));
@@ -313,8 +250,10 @@ impl Service {
     /// request itself is not looked at beyond its `seq`.
     pub fn refuse_envelope(&self, body: &[u8]) -> Vec<u8> {
         let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
-        let message = "the message carries too many envelope frames (at most 4, 1024 bytes)";
-        encode_reply(&Reply::error(seq, "bad_request", message.into()))
+        let refusal = Refusal::BadRequest(
+            "the message carries too many envelope frames (at most 4, 1024 bytes)".into(),
+        );
+        encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()))
     }
 
     fn apply(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
@@ -325,13 +264,13 @@ impl Service {
             }
             Op::Open => self.open(request, &mut reply)?,
             Op::Observe | Op::Query => self.bonuses(op, request, &mut reply)?,
+            Op::ObserveRollout => self.rollout(request, &mut reply)?,
             Op::EndEpisodes => {
                 let name = run_name(request)?;
                 let ids = field(&request.env_ids, "env_ids")?;
                 let engine = self.runs.get_mut(name)?;
                 engine.end_episodes(ids);
                 reply.rows = Some(engine.stats().rows);
-                self.meta.entry(name.to_string()).or_default().dirty = true;
             }
             Op::Stats => {
                 let engine = self.runs.get(run_name(request)?)?;
@@ -356,7 +295,7 @@ impl Service {
                             name: name.to_string(),
                             config: WireConfig::from_config(engine.config()),
                             rows: engine.stats().rows,
-                            batches: self.meta.get(name).map_or(0, |m| m.batches),
+                            batches: self.runs.book(name).ok()?.batches,
                             bytes: engine.bytes(),
                         })
                     })
@@ -386,13 +325,6 @@ impl Service {
         let engine = self.runs.get(name)?;
         if opened == Opened::Created {
             info!(run = %name, dim = engine.config().dim, "run created");
-            self.meta.insert(
-                name.to_string(),
-                RunMeta {
-                    dirty: true,
-                    ..RunMeta::default()
-                },
-            );
         }
         reply.opened = Some(
             match opened {
@@ -410,30 +342,85 @@ impl Service {
     fn bonuses(&mut self, op: Op, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
         let name = run_name(request)?;
         let embeddings = field(&request.embeddings, "embeddings")?;
-        let (count, dim) = embeddings
-            .shape_checked()
-            .map_err(|e| Refusal::new("bad_embeddings", e))?;
+        let (count, dim) = embeddings.shape_checked().map_err(Refusal::BadEmbeddings)?;
+        let ids = request.env_ids.as_deref();
+        let update = op == Op::Observe;
+        let use_ = if update {
+            Use::Observe(ids)
+        } else {
+            Use::Query
+        };
+        let need = self.check_batch(name, count, dim, use_)?;
+        self.reserve(need, format!("a batch of {count} rows"))?;
+        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
+        let engine = self.runs.get_mut(name)?;
+        let out = if update {
+            engine.observe(&rows, ids)?
+        } else {
+            engine.query(&rows, ids)?
+        };
+        if update {
+            self.observed(name)?;
+        }
+        self.fill(name, reply, out)
+    }
+
+    /// `observe_rollout`: a whole rollout's bonuses, as if stepped through.
+    fn rollout(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+        let name = run_name(request)?;
+        let embeddings = field(&request.embeddings, "embeddings")?;
+        let shape = embeddings
+            .any_shape_checked()
+            .map_err(Refusal::BadEmbeddings)?;
+        let [steps, envs, dim] = rollout_sides(&shape)?;
+        let ids: Vec<u64> = match &request.env_ids {
+            Some(ids) => ids.clone(),
+            None => (0..envs as u64).collect(),
+        };
+        let count = steps.saturating_mul(envs);
+        // Two flags per row besides the batch's own needs.
+        let need = self.check_batch(name, count, dim, Use::Observe(Some(&ids)))? + 2 * count as u64;
+        self.reserve(need, format!("a rollout of {count} rows"))?;
+        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
+        let read = |flags: &Option<protocol::WireFlags>, name: &str| {
+            flags.as_ref().map(|f| f.to_flags(name)).transpose()
+        };
+        let observed = read(&request.observed, "observed")?;
+        let episode_ends = read(&request.episode_ends, "episode_ends")?;
+        let rollout = Rollout {
+            shape: &[steps, envs, dim],
+            rows: &rows,
+            observed: observed.as_ref().map(FlagsBuf::as_flags),
+            episode_ends: episode_ends.as_ref().map(FlagsBuf::as_flags),
+            env_ids: request.env_ids.as_deref(),
+        };
+        let out = self.runs.get_mut(name)?.observe_rollout(&rollout)?;
+        self.observed(name)?;
+        self.fill(name, reply, out)
+    }
+
+    /// The checks every batch passes before it is decoded: the run, its
+    /// size and work against this server's limits, its row length, and the
+    /// env ids an observe would keep mid-episode. Returns the bytes it needs.
+    fn check_batch(&self, name: &str, count: usize, dim: usize, use_: Use) -> Result<u64, Refusal> {
         if count > self.settings.max_batch {
-            return Err(Refusal::new(
-                "batch_too_large",
-                format!(
-                    "batch of {count} rows is over this server's limit of {}",
-                    self.settings.max_batch
-                ),
-            ));
+            return Err(Refusal::BatchTooLarge {
+                rows: count,
+                limit: self.settings.max_batch,
+            });
         }
         let work = (count as u64).saturating_mul((dim as u64).saturating_mul(dim as u64));
         let max_work = self.settings.max_work;
         if work > max_work {
-            let rows = max_work / (dim as u64).saturating_mul(dim as u64).max(1);
-            return Err(Refusal::new(
-                "too_much_work",
-                format!("a batch of {count} rows at dim {dim} is {work} rows x dim^2 of work, over this server's limit of {max_work} (--max-work); send at most {rows} rows per request"),
-            ));
+            return Err(Refusal::TooMuchWork {
+                rows: count,
+                dim,
+                work,
+                limit: max_work,
+            });
         }
-        let ids = request.env_ids.as_deref();
         let engine = self.runs.get(name)?;
-        let config = engine.config().clone();
+        let config = engine.config();
         if dim != config.dim {
             return Err(crate::Error::WrongDim {
                 expected: config.dim,
@@ -441,68 +428,64 @@ impl Service {
             }
             .into());
         }
-        let (live, now) = match ids {
-            Some(ids) if op == Op::Observe => (engine.matrices_after(ids), engine.stats().matrices),
+        let (live, now) = match use_ {
+            Use::Observe(Some(ids)) => (engine.matrices_after(ids), engine.stats().matrices),
             _ => (0, 0),
         };
         if live > self.settings.max_envs {
-            return Err(Refusal::new(
-                "too_many_envs",
-                format!("this batch would keep {live} env ids mid-episode; this server allows {} per run (end episodes to free them)", self.settings.max_envs),
-            ));
+            return Err(Refusal::TooManyEnvs {
+                live,
+                limit: self.settings.max_envs,
+            });
         }
         // The rows as f64 and a gathered copy, three per-row results with
-        // their reply copies, new episode matrices, and a re-anchoring's factor.
+        // their reply copies; for an update, new episode matrices and a
+        // re-anchoring's factor.
         let (rows_bytes, results) = (8 * (count * dim) as u64, 8 * count as u64);
         let mut need = 2 * rows_bytes + 9 * results;
-        if op == Op::Observe {
-            need += Engine::bytes_with(&config, live.saturating_sub(now))
-                - Engine::bytes_with(&config, 0)
+        if let Use::Observe(_) = use_ {
+            need += Engine::bytes_with(config, live.saturating_sub(now))
+                - Engine::bytes_with(config, 0)
                 + 8 * (dim * dim) as u64;
         }
-        self.reserve(need, format!("a batch of {count} rows"))?;
-        let (_, _, rows) = embeddings
-            .to_f64()
-            .map_err(|e| Refusal::new("bad_embeddings", e))?;
-        let engine = self.runs.get_mut(name)?;
-        let out = if op == Op::Observe {
-            engine.observe(&rows, ids)?
-        } else {
-            engine.query(&rows, ids)?
-        };
-        let total = engine.stats().rows;
+        Ok(need)
+    }
+
+    /// Book-keeping after run `name` observed a batch: one more batch, and
+    /// a snapshot when `--snapshot-rows` says one is due.
+    fn observed(&mut self, name: &str) -> Result<(), Refusal> {
+        self.runs.count_batch(name)?;
+        let total = self.runs.get(name)?.stats().rows;
+        let since = total - self.runs.book(name)?.rows_at_snapshot;
+        let due = self
+            .settings
+            .snapshot_every
+            .rows
+            .is_some_and(|every| since >= every);
+        if due && self.settings.data_dir.is_some() {
+            // A failed snapshot is logged; the batch itself was applied.
+            let _ = self.save(name);
+        }
+        Ok(())
+    }
+
+    /// A reply's per-row arrays and the run's row count.
+    fn fill(&mut self, name: &str, reply: &mut Reply, out: Bonuses) -> Result<(), Refusal> {
         reply.variance = Some(ByteBuf::from(f64_bytes(&out.variance)));
         reply.bonus = Some(ByteBuf::from(f64_bytes(&out.bonus)));
         reply.reward = Some(ByteBuf::from(f64_bytes(&out.reward)));
-        reply.rows = Some(total);
-        let meta = self.meta.entry(name.to_string()).or_default();
-        meta.dirty = true;
-        if op == Op::Observe {
-            meta.batches += 1;
-            let due = self
-                .settings
-                .snapshot_every
-                .rows
-                .is_some_and(|every| total - meta.rows_at_snapshot >= every);
-            if due && self.settings.data_dir.is_some() {
-                // A failed snapshot is logged; the batch itself was applied.
-                let _ = self.save(name);
-            }
-        }
+        reply.rows = Some(self.runs.get(name)?.stats().rows);
         Ok(())
     }
 
     fn snapshot(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
         if self.settings.data_dir.is_none() {
-            return Err(Refusal::new(
-                "no_data_dir",
-                "this server keeps no snapshots: start it with --data-dir",
-            ));
+            return Err(Refusal::NoDataDir);
         }
         // Without a run, only the runs changed since their last snapshot.
         let names: Vec<String> = match &request.run {
             Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
-            None => self.changed(),
+            None => self.runs.changed(),
         };
         // One run failing (a full disk) does not stop the others.
         let failed: Vec<String> = names
@@ -513,15 +496,11 @@ impl Service {
             })
             .collect();
         if !failed.is_empty() {
-            return Err(Refusal::new(
-                "snapshot_failed",
-                format!(
-                    "{} of {} runs not written, their previous snapshots kept: {}",
-                    failed.len(),
-                    names.len(),
-                    failed.join("; ")
-                ),
-            ));
+            return Err(Refusal::SnapshotFailed {
+                failed: failed.len(),
+                total: names.len(),
+                details: failed.join("; "),
+            });
         }
         reply.saved = Some(names.len() as u64);
         Ok(())
@@ -536,11 +515,8 @@ impl Service {
         self.check_imported(&engine, self.runs.get(name).map_or(0, Engine::bytes))?;
         reply.config = Some(WireConfig::from_config(engine.config()));
         reply.rows = Some(engine.stats().rows);
-        self.runs.insert(name, engine)?;
+        self.runs.insert(name, engine, Book::unsaved())?;
         info!(run = %name, rows = reply.rows, "state imported");
-        let meta = self.meta.entry(name.to_string()).or_default();
-        meta.dirty = true;
-        meta.rows_at_snapshot = 0;
         Ok(())
     }
 
@@ -554,13 +530,10 @@ impl Service {
             return Err(RunError::DimTooLarge { dim, limit }.into());
         }
         if engine.config().scope == Scope::Episode && matrices > self.settings.max_envs {
-            return Err(Refusal::new(
-                "too_many_envs",
-                format!(
-                    "this state keeps {matrices} env ids mid-episode; this server allows {} per run",
-                    self.settings.max_envs
-                ),
-            ));
+            return Err(Refusal::TooManyImportedEnvs {
+                live: matrices,
+                limit: self.settings.max_envs,
+            });
         }
         let grows = engine.bytes().saturating_sub(replaced);
         self.reserve(grows, "the imported run")
@@ -569,7 +542,6 @@ impl Service {
     fn close(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
         let name = run_name(request)?;
         let engine = self.runs.close(name)?;
-        self.meta.remove(name);
         reply.rows = Some(engine.stats().rows);
         if let Some(dir) = &self.settings.data_dir {
             match std::fs::remove_file(snapshot::path_of(dir, name)) {
@@ -610,12 +582,12 @@ impl Service {
         if need <= free {
             return Ok(());
         }
-        Err(Refusal::new(
-            "out_of_memory",
-            format!(
-                "{what} needs {need} bytes; {free} of this server's {budget}-byte memory budget are free (--max-memory)"
-            ),
-        ))
+        Err(Refusal::OutOfMemory {
+            what: what.to_string(),
+            need,
+            free,
+            budget,
+        })
     }
 
     /// Snapshots run `name` if a data folder is set and the memory budget
@@ -626,15 +598,12 @@ impl Service {
         };
         let engine = self.runs.get(name).map_err(io::Error::other)?;
         self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
-            .map_err(|r| io::Error::other(r.message))?;
+            .map_err(io::Error::other)?;
         let rows = engine.stats().rows;
         match snapshot::write(dir, name, engine) {
             Ok(path) => {
                 debug!(run = %name, rows, file = %path.display(), "snapshot written");
-                let meta = self.meta.entry(name.to_string()).or_default();
-                meta.dirty = false;
-                meta.rows_at_snapshot = rows;
-                Ok(())
+                self.runs.saved(name, rows).map_err(io::Error::other)
             }
             Err(e) => {
                 error!(run = %name, error = %e, "snapshot failed");
@@ -649,21 +618,12 @@ impl Service {
         if self.settings.data_dir.is_none() {
             return (0, 0);
         }
-        let changed = self.changed();
+        let changed = self.runs.changed();
         let written = changed
             .iter()
             .filter(|name| self.save(name).is_ok())
             .count();
         (written, changed.len() - written)
-    }
-
-    /// The runs changed since their last snapshot.
-    fn changed(&self) -> Vec<String> {
-        self.meta
-            .iter()
-            .filter(|(_, m)| m.dirty)
-            .map(|(name, _)| name.clone())
-            .collect()
     }
 
     /// Runs the periodic snapshot when it is due at `now`.
@@ -690,32 +650,25 @@ impl Service {
 
 /// The client id and seq of a request whose header decoded, or why not.
 fn check_header(header: Result<Header, String>) -> Result<(String, u64), Refusal> {
-    let header = header
-        .map_err(|e| Refusal::new("bad_request", format!("not a MessagePack request map: {e}")))?;
+    let header =
+        header.map_err(|e| Refusal::BadRequest(format!("not a MessagePack request map: {e}")))?;
     match header.v {
         Some(PROTOCOL_VERSION) => {}
-        Some(v) => {
-            return Err(Refusal::new(
-                "unsupported_version",
-                format!(
-                    "protocol version {v} is not supported; this server speaks {PROTOCOL_VERSION}"
-                ),
-            ))
-        }
-        None => return Err(Refusal::new("bad_request", "missing field `v`")),
+        Some(v) => return Err(Refusal::UnsupportedVersion(v)),
+        None => return Err(Refusal::BadRequest("missing field `v`".into())),
     }
     let client = header
         .client
-        .ok_or_else(|| Refusal::new("bad_request", "missing field `client`"))?;
+        .ok_or_else(|| Refusal::BadRequest("missing field `client`".into()))?;
     if client.is_empty() || client.len() > 128 {
-        return Err(Refusal::new(
-            "bad_request",
-            format!("client id must be 1 to 128 bytes, got {}", client.len()),
-        ));
+        return Err(Refusal::BadRequest(format!(
+            "client id must be 1 to 128 bytes, got {}",
+            client.len()
+        )));
     }
     let seq = header
         .seq
-        .ok_or_else(|| Refusal::new("bad_request", "missing field `seq`"))?;
+        .ok_or_else(|| Refusal::BadRequest("missing field `seq`".into()))?;
     Ok((client, seq))
 }
 
@@ -726,7 +679,7 @@ fn run_name(request: &Request) -> Result<&str, Refusal> {
 fn field<'a, T>(value: &'a Option<T>, name: &str) -> Result<&'a T, Refusal> {
     value
         .as_ref()
-        .ok_or_else(|| Refusal::new("bad_request", format!("missing field `{name}`")))
+        .ok_or_else(|| Refusal::BadRequest(format!("missing field `{name}`")))
 }
 
 #[cfg(test)]

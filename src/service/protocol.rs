@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
 
 use crate::config::Config;
-use crate::engine::Stats;
+use crate::engine::{FlagsBuf, Stats};
 
 /// The protocol version this build speaks.
 pub const PROTOCOL_VERSION: u16 = 1;
@@ -40,6 +40,12 @@ pub struct Request {
     /// `import_state`: bytes from `export_state` (or the embedded backend).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state: Option<ByteBuf>,
+    /// `observe_rollout`: which rows are transitions (default: all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observed: Option<WireFlags>,
+    /// `observe_rollout`: which transitions end their episode (default: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_ends: Option<WireFlags>,
 }
 
 /// A request without its bulk fields (`embeddings`, `env_ids`, `state`),
@@ -75,6 +81,8 @@ impl From<RequestHead> for Request {
             embeddings: None,
             env_ids: None,
             state: None,
+            observed: None,
+            episode_ends: None,
         }
     }
 }
@@ -103,6 +111,8 @@ pub enum Op {
     Open,
     /// Bonuses for a batch, rows applied in order.
     Observe,
+    /// Bonuses for a whole rollout, as if stepped through.
+    ObserveRollout,
     /// Bonuses against the current state; only the query stream moves.
     Query,
     /// End the episodes of env ids (`episode` scope).
@@ -123,10 +133,11 @@ pub enum Op {
 
 impl Op {
     /// Every op, by its wire name.
-    pub const ALL: [(&'static str, Op); 11] = [
+    pub const ALL: [(&'static str, Op); 12] = [
         ("ping", Op::Ping),
         ("open", Op::Open),
         ("observe", Op::Observe),
+        ("observe_rollout", Op::ObserveRollout),
         ("query", Op::Query),
         ("end_episodes", Op::EndEpisodes),
         ("stats", Op::Stats),
@@ -136,6 +147,11 @@ impl Op {
         ("close", Op::Close),
         ("list_runs", Op::ListRuns),
     ];
+
+    /// Every op's wire name.
+    pub fn names() -> Vec<&'static str> {
+        Op::ALL.iter().map(|(name, _)| *name).collect()
+    }
 
     /// The op named `name`, if any.
     pub fn from_name(name: &str) -> Option<Op> {
@@ -147,7 +163,7 @@ impl Op {
     pub fn reads_bulk(self) -> bool {
         matches!(
             self,
-            Op::Observe | Op::Query | Op::EndEpisodes | Op::ImportState
+            Op::Observe | Op::ObserveRollout | Op::Query | Op::EndEpisodes | Op::ImportState
         )
     }
 
@@ -270,13 +286,19 @@ impl Embeddings {
     /// The row count and row length, checked against the data's length and
     /// dtype without reading the values.
     pub fn shape_checked(&self) -> Result<(usize, usize), String> {
-        self.layout().map(|(rows, dim, _)| (rows, dim))
+        let shape = self.layout("[B, d]", 2)?;
+        Ok((shape[0], shape[1]))
     }
 
-    /// The values as `f64` with the row count and row length, or why they
-    /// cannot be read.
-    pub fn to_f64(&self) -> Result<(usize, usize, Vec<f64>), String> {
-        let (rows, dim, width) = self.layout()?;
+    /// The shape, of any rank, checked against the data's length and dtype
+    /// without reading the values.
+    pub fn any_shape_checked(&self) -> Result<Vec<usize>, String> {
+        self.layout("", self.shape.len())
+    }
+
+    /// The values as `f64`, or why they cannot be read.
+    pub fn to_f64(&self) -> Result<Vec<f64>, String> {
+        let width = self.width()?;
         let values = if width == 4 {
             self.data
                 .chunks_exact(4)
@@ -288,36 +310,86 @@ impl Embeddings {
                 .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
                 .collect()
         };
-        Ok((rows, dim, values))
+        Ok(values)
     }
 
-    /// Rows, row length and bytes per value, once the shape, dtype and data
-    /// length agree.
-    fn layout(&self) -> Result<(usize, usize, usize), String> {
-        let [rows, dim] = self.shape[..] else {
+    fn width(&self) -> Result<usize, String> {
+        match self.dtype.as_str() {
+            "f32" => Ok(4),
+            "f64" => Ok(8),
+            other => Err(format!("dtype must be \"f32\" or \"f64\", got {other:?}")),
+        }
+    }
+
+    /// The shape, of `rank` entries (`named` for messages), once the shape,
+    /// dtype and data length agree.
+    fn layout(&self, named: &str, rank: usize) -> Result<Vec<usize>, String> {
+        if self.shape.len() != rank {
             return Err(format!(
-                "shape must be [B, d], got {} entries",
+                "shape must be {named}, got {} entries",
                 self.shape.len()
             ));
-        };
-        let width = match self.dtype.as_str() {
-            "f32" => 4,
-            "f64" => 8,
-            other => return Err(format!("dtype must be \"f32\" or \"f64\", got {other:?}")),
-        };
-        let expected = rows
-            .checked_mul(dim)
-            .and_then(|n| n.checked_mul(width))
-            .filter(|&n| n == self.data.len() as u64);
-        if expected.is_none() {
+        }
+        let width = self.width()?;
+        let bytes = self
+            .shape
+            .iter()
+            .try_fold(width as u64, |n, &side| n.checked_mul(side));
+        if bytes != Some(self.data.len() as u64) {
+            let need = self
+                .shape
+                .iter()
+                .fold(width as u128, |n, &side| n.saturating_mul(u128::from(side)));
             return Err(format!(
-                "shape [{rows}, {dim}] of {} needs {} bytes of data, got {}",
+                "shape {:?} of {} needs {need} bytes of data, got {}",
+                self.shape,
                 self.dtype,
-                u128::from(rows) * u128::from(dim) * u128::from(width),
                 self.data.len()
             ));
         }
-        Ok((rows as usize, dim as usize, width as usize))
+        // Every side is at most the data's length, so it fits a usize.
+        Ok(self.shape.iter().map(|&side| side as usize).collect())
+    }
+}
+
+/// Per-row flags of a rollout: one byte each, 0 or 1, step-major.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WireFlags {
+    /// `[steps, envs]`.
+    pub shape: Vec<u64>,
+    /// One byte per row.
+    pub data: ByteBuf,
+}
+
+impl WireFlags {
+    /// Encodes `flags` with their `shape`.
+    pub fn new(flags: &[bool], shape: &[usize]) -> Self {
+        WireFlags {
+            shape: shape.iter().map(|&side| side as u64).collect(),
+            data: ByteBuf::from(flags.iter().map(|&f| u8::from(f)).collect::<Vec<_>>()),
+        }
+    }
+
+    /// The flags and their shape, or why they cannot be read (`name` is
+    /// the field's).
+    pub fn to_flags(&self, name: &str) -> crate::Result<FlagsBuf> {
+        let values = self
+            .data
+            .iter()
+            .enumerate()
+            .map(|(i, &byte)| match byte {
+                0 | 1 => Ok(byte == 1),
+                other => Err(crate::Error::Rollout(format!(
+                    "{name} must hold one byte 0 or 1 per row, got {other} at {i}"
+                ))),
+            })
+            .collect::<crate::Result<Vec<bool>>>()?;
+        let shape = self
+            .shape
+            .iter()
+            .map(|&side| usize::try_from(side).unwrap_or(usize::MAX))
+            .collect();
+        Ok(FlagsBuf { shape, values })
     }
 }
 
@@ -348,7 +420,7 @@ pub struct Reply {
     /// `open`, `import_state`: the run's config, every field spelled out.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub config: Option<WireConfig>,
-    /// `observe`, `query`: `b` per row, little-endian `f64`.
+    /// `observe`, `observe_rollout`, `query`: `b` per row, little-endian `f64`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub variance: Option<ByteBuf>,
     /// `observe`, `query`: `β` per row, little-endian `f64`.

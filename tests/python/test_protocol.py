@@ -7,7 +7,14 @@ import msgpack
 import numpy as np
 import pytest
 
-from litee._client import CONFIG_FIELDS, decode_arrays, encode_config, encode_embeddings, encode_request
+from litee._client import (
+    CONFIG_FIELDS,
+    decode_arrays,
+    encode_config,
+    encode_embeddings,
+    encode_flags,
+    encode_request,
+)
 
 VECTORS = sorted((Path(__file__).resolve().parents[2] / "protocol" / "vectors").glob("*.json"))
 
@@ -36,7 +43,7 @@ def test_there_is_a_vector_for_every_op():
     messages = [json.loads(p.read_text())["message"] for p in VECTORS if ".request" in p.name]
     ops = {m["op"] for m in messages if m}
     assert {"ping", "open", "observe", "query", "end_episodes", "stats", "snapshot"} <= ops
-    assert {"export_state", "import_state", "close", "list_runs"} <= ops
+    assert {"export_state", "import_state", "close", "list_runs", "observe_rollout"} <= ops
 
 
 @pytest.mark.parametrize("path", VECTORS, ids=lambda p: p.stem)
@@ -58,9 +65,14 @@ def test_vector(path):
             emb = message["embeddings"]
             values = np.frombuffer(emb["data"], "<f4" if emb["dtype"] == "f32" else "<f8").reshape(emb["shape"])
             assert encode_embeddings(values) == emb
+        for name in ("observed", "episode_ends"):
+            if name in message:
+                flags = np.frombuffer(message[name]["data"], np.uint8).reshape(message[name]["shape"])
+                assert encode_flags(flags.astype(bool)) == message[name]
         if set(message.get("config", {})) == set(CONFIG_FIELDS):
             assert encode_config(message["config"]) == message["config"]
     elif "variance" in message:
         variance, bonus, reward = decode_arrays(message)
         assert variance.shape == bonus.shape == reward.shape == (len(message["variance"]) // 8,)
-        assert np.all(variance > 0)
+        # b > 0 for every row observed (a rollout's rows not observed get 0).
+        assert np.all(variance > 0) or message["seq"] == 16 and np.count_nonzero(variance == 0) == 1

@@ -78,16 +78,50 @@ def test_a_rollout_agrees_with_the_oracle_across_episode_ends():
         oracle.end_episodes(ids[ends[t]])
 
 
-def test_a_rollout_is_one_request_to_a_server_with_the_same_results(tmp_path):
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    address = f"ipc://{tmp_path_factory.mktemp('rollout')}/s.sock"
+    with Server("--bind", address):
+        yield address
+
+
+@pytest.fixture(params=["embedded", "server"])
+def server(request, served):
+    return None if request.param == "embedded" else served
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [litee.presets.sparse(seed=3), dict(scope="episode", normalize="std", mode="ts", seed=4)],
+    ids=["sparse", "episode-std"],
+)
+def test_a_rollout_is_one_request_to_a_server_with_the_same_results(settings, served):
     rng = np.random.default_rng(6)
     embeddings = rng.normal(size=(64, 4, D)).astype(np.float32)
-    settings = litee.presets.sparse(seed=3)
-    embedded = litee.Bonus(D, **settings).observe_rollout(embeddings)
-    with Server("--bind", f"ipc://{tmp_path}/s.sock"):
-        with litee.Bonus(D, **settings, backend=f"ipc://{tmp_path}/s.sock", run="rollout") as remote:
-            served = remote.observe_rollout(embeddings)
-            assert remote.stats()["rows"] == 256
-    np.testing.assert_array_equal(served.reward, embedded.reward)
+    observed = rng.random((64, 4)) > 0.1
+    ends = rng.random((64, 4)) > 0.9
+    embedded = litee.Bonus(D, **settings)
+    want = embedded.observe_rollout(embeddings, observed, ends, env_ids=[3, 1, 4, 7])
+    with litee.Bonus(D, **settings, backend=served, run=f"rollout-{settings['scope']}") as remote:
+        calls = []
+        call = remote._engine.call
+        remote._engine.call = lambda op, **fields: calls.append(op) or call(op, **fields)
+        got = remote.observe_rollout(embeddings, observed, ends, env_ids=[3, 1, 4, 7])
+        assert calls == ["observe_rollout"]
+        assert remote.stats() == embedded.stats()
+        assert remote.state_dict()["state"] == embedded.state_dict()["state"]
+    for name in ("variance", "bonus", "reward"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    assert got.reward.shape == (64, 4)
+
+
+def test_a_server_bounds_a_rollout_like_a_batch(tmp_path):
+    with Server("--bind", f"ipc://{tmp_path}/s.sock", "--max-batch", "100"):
+        with litee.Bonus(D, backend=f"ipc://{tmp_path}/s.sock", run="bounded") as remote:
+            with pytest.raises(litee.LiteeError, match="--max-batch") as refused:
+                remote.observe_rollout(np.ones((51, 2, D)))
+            assert refused.value.code == "batch_too_large" and remote.stats()["rows"] == 0
+            assert remote.observe_rollout(np.ones((50, 2, D))).reward.shape == (50, 2)
 
 
 LATE_ROW = np.arange(20)[:, None, None] == 15
@@ -102,28 +136,32 @@ def state_of(bonus):
     [
         ("run", lambda e, o, x: (e[:, :, :3], o, x), "wrong embedding length"),
         ("episode", lambda e, o, x: (e[:, :, :3], o, x), "wrong embedding length"),
-        ("episode", lambda e, o, x: (np.where(LATE_ROW, np.nan, e), o, x), "non-finite value nan at step 15"),
+        ("episode", lambda e, o, x: (np.where(LATE_ROW, np.nan, e), o, x), "non-finite value NaN at step 15, env 0"),
         ("run", lambda e, o, x: (np.where(LATE_ROW, np.inf, e), o, x), "non-finite value inf"),
-        ("run", lambda e, o, x: (e, o[:5], x), "observed: must have the rollout's shape"),
-        ("episode", lambda e, o, x: (e, o, x[:, :1]), "episode_ends: must have the rollout's shape"),
-        ("run", lambda e, o, x: (e[0], o, x), r"\(steps, envs, dim\)"),
+        ("run", lambda e, o, x: (e, o[:5], x), r"observed must have the rollout's shape \(steps, envs\) = \(20, 2\)"),
+        ("episode", lambda e, o, x: (e, o, x[:, :1]), "episode_ends must have the rollout's shape"),
+        ("run", lambda e, o, x: (e[0], o, x), r"\(steps, envs, dim\) array, got 2 dimensions"),
     ],
 )
-def test_a_rejected_rollout_names_the_problem_and_changes_nothing(scope, change, message):
+def test_a_rejected_rollout_names_the_problem_and_changes_nothing(scope, change, message, server):
     rng = np.random.default_rng(8)
-    bonus = litee.Bonus(D, scope=scope, mode="ts", seed=2)
+    remote = {} if server is None else {"backend": server, "run": f"refused-{scope}"}
+    bonus = litee.Bonus(D, scope=scope, mode="ts", seed=2, normalize="std", **remote)
     bonus.observe(rng.normal(size=(3, D)), [0, 1, 0])
     before = state_of(bonus)
     embeddings, observed = rng.normal(size=(20, 2, D)), np.ones((20, 2), dtype=bool)
     ends = np.zeros((20, 2), dtype=bool)
-    ends[[4, 9], 1] = True  # episode scope: several engine calls, the bad row in a late one
-    with pytest.raises(litee.LiteeError, match=message):
+    ends[[4, 9], 1] = True  # episode scope: several stretches, the bad row in a late one
+    with pytest.raises(litee.LiteeError, match=message) as refused:
         bonus.observe_rollout(*change(embeddings, observed, ends))
     assert state_of(bonus) == before
+    if server is not None:
+        assert refused.value.code in ("wrong_dim", "non_finite", "bad_rollout")
 
 
-def test_bad_env_ids_are_refused_before_anything_changes():
-    bonus = litee.Bonus(D, scope="episode")
+def test_bad_env_ids_are_refused_before_anything_changes(server):
+    remote = {} if server is None else {"backend": server, "run": "bad-ids"}
+    bonus = litee.Bonus(D, scope="episode", **remote)
     before = state_of(bonus)
     embeddings = np.ones((4, 2, D))
     with pytest.raises(litee.LiteeError, match="one per sub-env"):

@@ -10,8 +10,16 @@ fn main() {
             if let Some(embeddings) = &request.embeddings {
                 if let Ok((rows, dim)) = embeddings.shape_checked() {
                     // The fuzzer's inputs are small, so the values are too.
-                    let (r, d, values) = embeddings.to_f64().unwrap();
-                    assert_eq!((r, d, values.len()), (rows, dim, rows * dim));
+                    assert_eq!(embeddings.to_f64().unwrap().len(), rows * dim);
+                }
+                if let Ok(shape) = embeddings.any_shape_checked() {
+                    let values: usize = shape.iter().product();
+                    assert_eq!(embeddings.to_f64().unwrap().len(), values);
+                }
+            }
+            for flags in [&request.observed, &request.episode_ends].into_iter().flatten() {
+                if let Ok(read) = flags.to_flags("observed") {
+                    assert_eq!(read.values.len(), flags.data.len());
                 }
             }
             if let Some(config) = &request.config {

@@ -1,0 +1,142 @@
+//! Why the service refused a request: one typed error per kind, each with
+//! the stable code a reply carries (`protocol/PROTOCOL.md`, "Error codes").
+
+use thiserror::Error;
+
+use crate::error::quoted;
+use crate::runs::RunError;
+
+/// A refused request. Nothing changed.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum Refusal {
+    /// Not a request map, a field missing or of the wrong type.
+    #[error("{0}")]
+    BadRequest(String),
+    /// A protocol version this server does not speak.
+    #[error("protocol version {} is not supported; this server speaks {}", .0, super::protocol::PROTOCOL_VERSION)]
+    UnsupportedVersion(u16),
+    /// An op that does not exist.
+    #[error("unknown op {}; known: {}", quoted(.0), super::protocol::Op::names().join(", "))]
+    UnknownOp(String),
+    /// A request over `--max-message-bytes`.
+    #[error("request of {size} bytes is over this server's limit of {limit}")]
+    MessageTooLarge {
+        /// The request's size.
+        size: usize,
+        /// `--max-message-bytes`.
+        limit: usize,
+    },
+    /// A `seq` older than the client's latest state-changing request.
+    #[error("seq {seq} is older than this client's latest request ({latest}); not applied")]
+    StaleSeq {
+        /// The request's `seq`.
+        seq: u64,
+        /// The client's latest.
+        latest: u64,
+    },
+    /// The retry cache has no room for a new client.
+    #[error("this server keeps the latest reply of up to {max_clients} clients in {max_bytes} bytes for retries, and none has been idle for {keep_for} s; retry later, or reuse this process's client id")]
+    ReplayCacheFull {
+        /// `--max-clients`.
+        max_clients: usize,
+        /// `--max-replay-bytes`.
+        max_bytes: u64,
+        /// Seconds an entry is kept at least.
+        keep_for: u64,
+    },
+    /// Embeddings whose dtype, shape and data do not agree.
+    #[error("{0}")]
+    BadEmbeddings(String),
+    /// A batch over `--max-batch` rows.
+    #[error("batch of {rows} rows is over this server's limit of {limit} (--max-batch)")]
+    BatchTooLarge {
+        /// The batch's rows.
+        rows: usize,
+        /// `--max-batch`.
+        limit: usize,
+    },
+    /// A batch over `--max-work`.
+    #[error("a batch of {rows} rows at dim {dim} is {work} rows x dim^2 of work, over this server's limit of {limit} (--max-work); send at most {} rows per request", limit / (*dim as u64).saturating_mul(*dim as u64).max(1))]
+    TooMuchWork {
+        /// The batch's rows.
+        rows: usize,
+        /// Their length.
+        dim: usize,
+        /// rows × dim².
+        work: u64,
+        /// `--max-work`.
+        limit: u64,
+    },
+    /// A batch that would keep more env ids mid-episode than `--max-envs`.
+    #[error("this batch would keep {live} env ids mid-episode; this server allows {limit} per run (end episodes to free them)")]
+    TooManyEnvs {
+        /// Env ids mid-episode after the batch.
+        live: usize,
+        /// `--max-envs`.
+        limit: usize,
+    },
+    /// A state holding more env ids mid-episode than `--max-envs`.
+    #[error("this state keeps {live} env ids mid-episode; this server allows {limit} per run")]
+    TooManyImportedEnvs {
+        /// Env ids mid-episode in the state.
+        live: usize,
+        /// `--max-envs`.
+        limit: usize,
+    },
+    /// `snapshot` on a server without `--data-dir`.
+    #[error("this server keeps no snapshots: start it with --data-dir")]
+    NoDataDir,
+    /// Some runs' snapshots could not be written.
+    #[error("{failed} of {total} runs not written, their previous snapshots kept: {details}")]
+    SnapshotFailed {
+        /// Runs not written.
+        failed: usize,
+        /// Runs asked for.
+        total: usize,
+        /// Each failed run and why.
+        details: String,
+    },
+    /// What the request needs would pass `--max-memory`.
+    #[error("{what} needs {need} bytes; {free} of this server's {budget}-byte memory budget are free (--max-memory)")]
+    OutOfMemory {
+        /// What needed the memory.
+        what: String,
+        /// Bytes needed.
+        need: u64,
+        /// Bytes free.
+        free: u64,
+        /// `--max-memory`.
+        budget: u64,
+    },
+    /// A refusal about runs.
+    #[error(transparent)]
+    Run(#[from] RunError),
+}
+
+impl From<crate::Error> for Refusal {
+    fn from(e: crate::Error) -> Self {
+        Refusal::Run(RunError::Engine(e))
+    }
+}
+
+impl Refusal {
+    /// A stable, machine-readable code for the error kind.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Refusal::BadRequest(_) => "bad_request",
+            Refusal::UnsupportedVersion(_) => "unsupported_version",
+            Refusal::UnknownOp(_) => "unknown_op",
+            Refusal::MessageTooLarge { .. } => "message_too_large",
+            Refusal::StaleSeq { .. } => "stale_seq",
+            Refusal::ReplayCacheFull { .. } => "replay_cache_full",
+            Refusal::BadEmbeddings(_) => "bad_embeddings",
+            Refusal::BatchTooLarge { .. } => "batch_too_large",
+            Refusal::TooMuchWork { .. } => "too_much_work",
+            Refusal::TooManyEnvs { .. } | Refusal::TooManyImportedEnvs { .. } => "too_many_envs",
+            Refusal::NoDataDir => "no_data_dir",
+            Refusal::SnapshotFailed { .. } => "snapshot_failed",
+            Refusal::OutOfMemory { .. } => "out_of_memory",
+            Refusal::Run(e) => e.code(),
+        }
+    }
+}
