@@ -93,6 +93,51 @@ named_enum!(Scope, "scope", Run => "run", Episode => "episode");
 named_enum!(Form, "form", Sqrt => "sqrt", Quadratic => "quadratic");
 named_enum!(Normalize, "normalize", None => "none", Std => "std");
 
+/// What kind of value a config field holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// A non-negative integer (`dim`, `seed`).
+    Count,
+    /// A float (`ridge`, `alpha`).
+    Real,
+    /// One of the field's names (`mode`, `scope`, `form`, `normalize`).
+    Name,
+}
+
+impl Kind {
+    /// What a value of this kind is, for messages.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Kind::Count => "a non-negative integer",
+            Kind::Real => "a number",
+            Kind::Name => "a string",
+        }
+    }
+}
+
+/// A config field's value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Value<'a> {
+    /// For [`Kind::Count`] fields.
+    Count(u64),
+    /// For [`Kind::Real`] fields.
+    Real(f64),
+    /// For [`Kind::Name`] fields.
+    Name(&'a str),
+}
+
+/// Every config field, in the contract's (and the protocol's) order.
+pub const FIELDS: [(&str, Kind); 8] = [
+    ("dim", Kind::Count),
+    ("ridge", Kind::Real),
+    ("alpha", Kind::Real),
+    ("mode", Kind::Name),
+    ("scope", Kind::Name),
+    ("form", Kind::Name),
+    ("normalize", Kind::Name),
+    ("seed", Kind::Count),
+];
+
 /// The configuration of one run. [`Config::new`] gives the contract's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Config {
@@ -145,6 +190,59 @@ impl Config {
             normalize: Normalize::None,
             seed: 0,
         }
+    }
+
+    /// The field `name`, with its kind; an unknown name is an
+    /// `invalid_config` error that lists the fields.
+    pub fn field(name: &str) -> Result<(&'static str, Kind)> {
+        FIELDS
+            .iter()
+            .find(|(field, _)| *field == name)
+            .copied()
+            .ok_or_else(|| Error::InvalidConfig {
+                field: "settings",
+                reason: format!(
+                    "have no field {name:?}; the fields are {}",
+                    FIELDS.map(|(field, _)| field).join(", ")
+                ),
+            })
+    }
+
+    /// Sets field `name` to `value`, which must be of the field's kind (a
+    /// name is parsed; ranges are checked by [`Config::validate`]).
+    pub fn set(&mut self, name: &str, value: Value) -> Result<()> {
+        let (field, kind) = Config::field(name)?;
+        let wrong = || Error::InvalidConfig {
+            field,
+            reason: format!("must be {}, got {value:?}", kind.describe()),
+        };
+        match (field, value) {
+            ("dim", Value::Count(n)) => self.dim = usize::try_from(n).map_err(|_| wrong())?,
+            ("seed", Value::Count(n)) => self.seed = n,
+            ("ridge", Value::Real(x)) => self.ridge = x,
+            ("alpha", Value::Real(x)) => self.alpha = x,
+            ("mode", Value::Name(s)) => self.mode = s.parse()?,
+            ("scope", Value::Name(s)) => self.scope = s.parse()?,
+            ("form", Value::Name(s)) => self.form = s.parse()?,
+            ("normalize", Value::Name(s)) => self.normalize = s.parse()?,
+            _ => return Err(wrong()),
+        }
+        Ok(())
+    }
+
+    /// The value of field `field` (one of [`FIELDS`]).
+    pub fn get(&self, field: &str) -> Option<Value<'static>> {
+        Some(match field {
+            "dim" => Value::Count(self.dim as u64),
+            "seed" => Value::Count(self.seed),
+            "ridge" => Value::Real(self.ridge),
+            "alpha" => Value::Real(self.alpha),
+            "mode" => Value::Name(self.mode.as_str()),
+            "scope" => Value::Name(self.scope.as_str()),
+            "form" => Value::Name(self.form.as_str()),
+            "normalize" => Value::Name(self.normalize.as_str()),
+            _ => return None,
+        })
     }
 
     /// Checks every field against the contract's ranges.

@@ -15,6 +15,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
+use crate::config::{Kind, Value, FIELDS};
 use crate::{Bonuses, Config, Engine, Error, FlagsBuf, Rollout};
 
 create_exception!(
@@ -24,8 +25,56 @@ create_exception!(
     "Invalid input or state; nothing was changed."
 );
 
+/// `error` as a `LiteeError` whose `code` is the error's stable code, as a
+/// server's refusal carries it.
 fn to_py_err(error: Error) -> PyErr {
-    LiteeError::new_err(error.to_string())
+    let err = LiteeError::new_err(error.to_string());
+    Python::attach(|py| {
+        // Setting an attribute on a fresh exception instance cannot fail.
+        let _ = err.value(py).setattr("code", error.code());
+    });
+    err
+}
+
+/// A config from `dim` and keyword settings: the engine's defaults for
+/// those left out, every field checked.
+fn config_from(dim: usize, settings: Option<&Bound<'_, PyDict>>) -> PyResult<Config> {
+    let mut config = Config::new(dim);
+    for (key, value) in settings.into_iter().flat_map(|s| s.iter()) {
+        let name: String = key.extract()?;
+        let (field, kind) = Config::field(&name).map_err(to_py_err)?;
+        let wrong = || {
+            to_py_err(Error::InvalidConfig {
+                field,
+                reason: format!("must be {}, got {value}", kind.describe()),
+            })
+        };
+        match kind {
+            Kind::Count => config.set(field, Value::Count(value.extract().map_err(|_| wrong())?)),
+            Kind::Real => config.set(field, Value::Real(value.extract().map_err(|_| wrong())?)),
+            Kind::Name => {
+                let text: String = value.extract().map_err(|_| wrong())?;
+                config.set(field, Value::Name(&text))
+            }
+        }
+        .map_err(to_py_err)?;
+    }
+    config.validate().map_err(to_py_err)?;
+    Ok(config)
+}
+
+/// `config` as a dict, every field in the contract's order.
+fn config_dict<'py>(py: Python<'py>, config: &Config) -> PyResult<Bound<'py, PyDict>> {
+    let dict = PyDict::new(py);
+    for (field, _) in FIELDS {
+        match config.get(field) {
+            Some(Value::Count(n)) => dict.set_item(field, n)?,
+            Some(Value::Real(x)) => dict.set_item(field, x)?,
+            Some(Value::Name(text)) => dict.set_item(field, text)?,
+            None => {}
+        }
+    }
+    Ok(dict)
 }
 
 /// A batch's values as `f64`, borrowed when the caller's array allows.
@@ -170,30 +219,21 @@ type BonusArrays<'py> = (
 
 #[pymethods]
 impl PyEngine {
+    /// A fresh run of embedding length `dim`; settings left out take the
+    /// engine's defaults.
     #[new]
-    #[pyo3(signature = (dim, ridge, alpha, mode, scope, form, normalize, seed))]
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        dim: usize,
-        ridge: f64,
-        alpha: f64,
-        mode: &str,
-        scope: &str,
-        form: &str,
-        normalize: &str,
-        seed: u64,
-    ) -> PyResult<Self> {
-        let config = Config {
-            dim,
-            ridge,
-            alpha,
-            mode: mode.parse().map_err(to_py_err)?,
-            scope: scope.parse().map_err(to_py_err)?,
-            form: form.parse().map_err(to_py_err)?,
-            normalize: normalize.parse().map_err(to_py_err)?,
-            seed,
-        };
-        let engine = Engine::new(config).map_err(to_py_err)?;
+    #[pyo3(signature = (dim, **settings))]
+    fn new(dim: usize, settings: Option<&Bound<'_, PyDict>>) -> PyResult<Self> {
+        let engine = Engine::new(config_from(dim, settings)?).map_err(to_py_err)?;
+        Ok(PyEngine {
+            engine: Mutex::new(engine),
+        })
+    }
+
+    /// A run restored from `export_state`'s bytes.
+    #[staticmethod]
+    fn from_state(py: Python<'_>, state: &[u8]) -> PyResult<Self> {
+        let engine = py.detach(|| Engine::import(state)).map_err(to_py_err)?;
         Ok(PyEngine {
             engine: Mutex::new(engine),
         })
@@ -260,18 +300,8 @@ impl PyEngine {
 
     /// The run's config as a dict.
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let engine = self.lock();
-        let c = engine.config();
-        let dict = PyDict::new(py);
-        dict.set_item("dim", c.dim)?;
-        dict.set_item("ridge", c.ridge)?;
-        dict.set_item("alpha", c.alpha)?;
-        dict.set_item("mode", c.mode.as_str())?;
-        dict.set_item("scope", c.scope.as_str())?;
-        dict.set_item("form", c.form.as_str())?;
-        dict.set_item("normalize", c.normalize.as_str())?;
-        dict.set_item("seed", c.seed)?;
-        Ok(dict)
+        let config = self.lock().config().clone();
+        config_dict(py, &config)
     }
 
     /// Rows seen, live matrices and the last batch's figures, as a dict.
@@ -302,6 +332,18 @@ impl PyEngine {
     }
 }
 
+/// The full config of a run of embedding length `dim` with these settings,
+/// checked, as a dict in the contract's field order.
+#[pyfunction]
+#[pyo3(signature = (dim, **settings))]
+fn config<'py>(
+    py: Python<'py>,
+    dim: usize,
+    settings: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    config_dict(py, &config_from(dim, settings)?)
+}
+
 /// Runs `litee-server` with these command-line arguments (without the
 /// program name) until SIGTERM or SIGINT; returns its exit code.
 #[pyfunction]
@@ -317,6 +359,9 @@ fn serve(py: Python<'_>, args: Vec<String>) -> i32 {
 fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyEngine>()?;
     m.add_function(wrap_pyfunction!(serve, m)?)?;
+    m.add_function(wrap_pyfunction!(config, m)?)?;
+    m.add("CONFIG_FIELDS", FIELDS.map(|(field, _)| field))?;
+    m.add("VERSION", env!("CARGO_PKG_VERSION"))?;
     m.add("LiteeError", m.py().get_type::<LiteeError>())?;
     m.add("STATE_VERSION", crate::state::STATE_VERSION)?;
     Ok(())

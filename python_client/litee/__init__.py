@@ -15,7 +15,7 @@ Named settings chosen by a measured study: `litee.Bonus(dim=64, **litee.presets.
 
 from litee import presets
 from litee._bonus import Bonus, Bonuses, ServerUnavailable
-from litee._engine import STATE_VERSION, LiteeError
+from litee._engine import STATE_VERSION, VERSION, LiteeError
 
 __all__ = ["Bonus", "Bonuses", "LiteeError", "STATE_VERSION", "ServerUnavailable", "presets"]
-__version__ = "0.1.0"
+__version__ = VERSION

@@ -9,6 +9,13 @@ import numpy as np
 from litee import _engine
 
 
+def refusal(code: str, message: str) -> _engine.LiteeError:
+    """A LiteeError raised by the Python face itself, with its stable `code`."""
+    error = _engine.LiteeError(message)
+    error.code = code
+    return error
+
+
 def as_rows(embeddings: Any) -> np.ndarray:
     """Embeddings as a numpy array the engine takes: float32 or float64."""
     array = np.asarray(embeddings)
@@ -27,9 +34,9 @@ def as_ids(env_ids: Any) -> np.ndarray | None:
     if ids.ndim == 0:
         ids = ids.reshape(1)
     if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
-        raise _engine.LiteeError(f"env ids: must be a 1-D array of integers, got {ids.dtype} of shape {ids.shape}")
+        raise refusal("bad_env_ids", f"env ids: must be a 1-D array of integers, got {ids.dtype} of shape {ids.shape}")
     if ids.size and ids.min() < 0:
-        raise _engine.LiteeError(f"env ids: must be >= 0, got {int(ids.min())}")
+        raise refusal("bad_env_ids", f"env ids: must be >= 0, got {int(ids.min())}")
     return np.ascontiguousarray(ids, dtype=np.uint64)
 
 

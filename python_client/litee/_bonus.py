@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from litee import _engine
-from litee._arrays import as_flags, as_ids, as_rows
+from litee._arrays import as_flags, as_ids, as_rows, refusal
 
 
 class Bonuses(NamedTuple):
@@ -34,14 +34,6 @@ class Bonus:
 
     Args:
         dim: embedding length d.
-        ridge: lambda; A starts as lambda * I (> 0).
-        alpha: exploration coefficient (0 to 1e100); reward delta is alpha * bonus.
-        mode: "ucb" (sqrt(b)) or "ts" (Thompson draw N(0, b)).
-        scope: "run" (one A shared by all envs) or "episode" (one A per env id,
-            reset when that env's episode ends).
-        form: "sqrt" (Litee) or "quadratic" (E3B's elliptical bonus b).
-        normalize: "none", or "std" to divide by the running std of raw bonuses.
-        seed: seed of the Thompson-sampling draws.
         backend: "embedded" (the default: nothing to start), or the address of
             a litee-server, "tcp://HOST:PORT" or "ipc://PATH".
         run: with a server, the run's name. Every Bonus naming the same run
@@ -49,36 +41,50 @@ class Bonus:
         timeout: with a server, seconds to wait for each reply before retrying.
         retries: with a server, how often a request is retried before
             `litee.ServerUnavailable` is raised. A retry is never applied twice.
+        **config: the run's settings, by keyword (the engine checks them and
+            fills in those left out; the defaults are shown):
 
-    Invalid input raises `litee.LiteeError` (a ValueError) and changes nothing.
-    The object is safe to share between threads; the embedded engine releases
-    the GIL. A Bonus on a server pickles as its address and run, so a worker
-    process that unpickles it attaches to the same run.
+            - ridge={ridge}: lambda; A starts as lambda * I (> 0).
+            - alpha={alpha}: exploration coefficient (0 to 1e100); the reward
+              delta is alpha * bonus.
+            - mode={mode!r}: "ucb" (sqrt(b)) or "ts" (Thompson draw N(0, b)).
+            - scope={scope!r}: "run" (one A shared by all envs) or "episode"
+              (one A per env id, reset when that env's episode ends).
+            - form={form!r}: "sqrt" (Litee) or "quadratic" (E3B's elliptical bonus b).
+            - normalize={normalize!r}: "none", or "std" to divide by the running
+              std of raw bonuses.
+            - seed={seed}: seed of the Thompson-sampling draws.
+
+    Invalid input raises `litee.LiteeError` (a ValueError) and changes nothing;
+    its `code` is the engine's or the server's stable error code. The object
+    is safe to share between threads; the embedded engine releases the GIL. A
+    Bonus on a server pickles as its address and run, so a worker process that
+    unpickles it attaches to the same run.
     """
 
     def __init__(
         self,
         dim: int,
-        ridge: float = 1.0,
-        alpha: float = 0.1,
-        mode: str = "ucb",
-        scope: str = "run",
-        form: str = "sqrt",
-        normalize: str = "none",
-        seed: int = 0,
         *,
         backend: str = EMBEDDED,
         run: str | None = None,
         timeout: float = 5.0,
         retries: int = 2,
+        **config: Any,
     ) -> None:
         if backend == EMBEDDED:
             if run is not None:
-                raise _engine.LiteeError("run= names a run on a litee-server; the embedded backend has none")
-            self._engine = _engine.Engine(dim, ridge, alpha, mode, scope, form, normalize, seed)
+                raise refusal("invalid_backend", "run= names a run on a litee-server; the embedded backend has none")
+            self._engine = _engine.Engine(dim, **config)
         else:
-            config = dict(dim=dim, ridge=ridge, alpha=alpha, mode=mode, scope=scope, form=form, normalize=normalize)
-            self._engine = _remote(backend, run, {**config, "seed": seed}, timeout, retries)
+            self._engine = _remote(backend, run, _engine.config(dim, **config), timeout, retries)
+
+    @classmethod
+    def from_state(cls, state_dict: dict[str, Any]) -> Bonus:
+        """An embedded Bonus restored from `state_dict()`'s output, config included."""
+        bonus = cls.__new__(cls)
+        bonus._engine = _engine.Engine.from_state(_state_bytes(state_dict))
+        return bonus
 
     @classmethod
     def attach(cls, backend: str, run: str, *, timeout: float = 5.0, retries: int = 2) -> Bonus:
@@ -100,7 +106,7 @@ class Bonus:
     def snapshot(self) -> None:
         """Asks the server to write this run's snapshot now (it needs --data-dir)."""
         if self.backend == EMBEDDED:
-            raise _engine.LiteeError("snapshot() is for runs on a litee-server; save state_dict() instead")
+            raise refusal("invalid_backend", "snapshot() is for runs on a litee-server; save state_dict() instead")
         self._engine.snapshot()
 
     def close(self) -> None:
@@ -183,11 +189,7 @@ class Bonus:
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Restores `state_dict()`'s output; later results are bit-identical."""
-        try:
-            state = state_dict["state"]
-        except (KeyError, TypeError) as error:
-            raise _engine.LiteeError("invalid state: expected the dict returned by state_dict()") from error
-        self._engine.import_state(bytes(state))
+        self._engine.import_state(_state_bytes(state_dict))
 
     def __getstate__(self) -> dict[str, Any]:
         if self.backend == EMBEDDED:
@@ -199,8 +201,7 @@ class Bonus:
         if "backend" in state:
             self._engine = _remote(state["backend"], state["run"], None, state["timeout"], state["retries"])
             return
-        self._engine = _engine.Engine(1, 1.0, 0.0, "ucb", "run", "sqrt", "none", 0)
-        self.load_state_dict(state)
+        self._engine = _engine.Engine.from_state(_state_bytes(state))
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in self.config.items())
@@ -209,10 +210,22 @@ class Bonus:
         return f"litee.Bonus({fields})"
 
 
+if Bonus.__doc__:  # the defaults it shows are the engine's (None under python -OO)
+    Bonus.__doc__ = Bonus.__doc__.format(**_engine.config(1))
+
+
+def _state_bytes(state_dict: Any) -> bytes:
+    try:
+        return bytes(state_dict["state"])
+    except (KeyError, TypeError) as error:
+        raise refusal("invalid_state", "invalid state: expected the dict returned by state_dict()") from error
+
+
 def _remote(address: str, run: str | None, config: dict[str, Any] | None, timeout: float, retries: int) -> Any:
     if not isinstance(address, str) or not address.startswith(("tcp://", "ipc://")):
-        raise _engine.LiteeError(
-            f"backend must be {EMBEDDED!r} or a litee-server address (tcp://HOST:PORT or ipc://PATH), got {address!r}"
+        raise refusal(
+            "invalid_backend",
+            f"backend must be {EMBEDDED!r} or a litee-server address (tcp://HOST:PORT or ipc://PATH), got {address!r}",
         )
     from litee._client import RemoteEngine
 

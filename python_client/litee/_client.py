@@ -20,17 +20,16 @@ import msgpack
 import numpy as np
 import zmq
 
+from litee import _engine
+from litee._arrays import refusal
 from litee._bonus import ServerUnavailable
-from litee._engine import LiteeError
 
 PROTOCOL_VERSION = 1
-CONFIG_FIELDS = ("dim", "ridge", "alpha", "mode", "scope", "form", "normalize", "seed")
 
 
 def encode_config(config: dict[str, Any]) -> dict[str, Any]:
-    """A config as the protocol writes it: every field, in the protocol's order."""
-    kinds = {"dim": int, "ridge": float, "alpha": float, "seed": int}
-    return {name: kinds.get(name, str)(config[name]) for name in CONFIG_FIELDS}
+    """A config as the protocol writes it: every field, checked, in the protocol's order."""
+    return _engine.config(**config)
 
 
 def encode_embeddings(embeddings: np.ndarray) -> dict[str, Any]:
@@ -82,7 +81,9 @@ class RemoteEngine:
         self, address: str, run: str, config: dict[str, Any] | None, timeout: float = 5.0, retries: int = 2
     ) -> None:
         if not isinstance(run, str) or not run:
-            raise LiteeError("a sidecar backend needs a run name: Bonus(..., backend=address, run='name')")
+            raise refusal(
+                "invalid_backend", "a sidecar backend needs a run name: Bonus(..., backend=address, run='name')"
+            )
         self.address = address
         self.run = run
         self.timeout = float(timeout)
@@ -92,7 +93,7 @@ class RemoteEngine:
         self._lock = threading.Lock()
         self._pid = os.getpid()
         self._socket: zmq.Socket | None = None
-        reply = self.call("open", config=None if config is None else encode_config(config))
+        reply = self.call("open", config=config)
         self._config = dict(reply["config"])
 
     def _connect(self) -> zmq.Socket:
@@ -133,9 +134,7 @@ class RemoteEngine:
                 )
         if not reply.get("ok"):
             error = reply.get("error") or {}
-            failure = LiteeError(error.get("message", "the server refused the request"))
-            failure.code = error.get("code", "unknown")
-            raise failure
+            raise refusal(error.get("code", "unknown"), error.get("message", "the server refused the request"))
         return reply
 
     def _await(self, seq: int) -> dict[str, Any] | None:
@@ -159,7 +158,9 @@ class RemoteEngine:
 
     def _bonuses(self, op: str, embeddings: np.ndarray, env_ids: np.ndarray | None):
         if embeddings.ndim not in (1, 2):
-            raise LiteeError(f"embeddings must be 1-D (d,) or 2-D (B, d), got {embeddings.ndim} dimensions")
+            raise refusal(
+                "bad_embeddings", f"embeddings must be 1-D (d,) or 2-D (B, d), got {embeddings.ndim} dimensions"
+            )
         ids = None if env_ids is None else env_ids.tolist()
         return decode_arrays(self.call(op, embeddings=encode_embeddings(embeddings), env_ids=ids))
 

@@ -14,8 +14,10 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-SETTINGS = ("ridge", "alpha", "mode", "scope", "form", "normalize", "seed")
-"""The Bonus settings a preset fixes or an override may replace."""
+from litee._engine import CONFIG_FIELDS
+
+SETTINGS = tuple(field for field in CONFIG_FIELDS if field != "dim")
+"""The Bonus settings a preset fixes or an override may replace: the engine's config fields but `dim`."""
 
 _PRESETS: dict[str, dict[str, Any]] = {
     # Sparse rewards, on-policy (PPO on MiniGrid). Thompson draws are zero-mean,

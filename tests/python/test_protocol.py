@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from litee._client import (
-    CONFIG_FIELDS,
     decode_arrays,
     encode_config,
     encode_embeddings,
     encode_flags,
     encode_request,
 )
+from litee._engine import CONFIG_FIELDS
 
 VECTORS = sorted((Path(__file__).resolve().parents[2] / "protocol" / "vectors").glob("*.json"))
 

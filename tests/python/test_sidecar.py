@@ -1,11 +1,14 @@
 """The sidecar backend against real litee-server processes over real sockets."""
 
+import importlib.metadata
 import multiprocessing
 import os
 import pickle
+import re
 import signal
 import threading
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import msgpack
@@ -249,6 +252,67 @@ def test_errors_reach_the_client_as_lite_errors_with_codes(server):
     assert caught.value.code == "no_data_dir"
     with pytest.raises(litee.LiteeError, match="state_dict"):
         litee.Bonus(D).snapshot()
+
+
+BAD_CALLS = [
+    (lambda b: b.observe(np.ones((2, 3))), "wrong_dim", "expected rows of 8 values, got 3"),
+    (lambda b: b.observe(np.full((1, D), np.nan)), "non_finite", "non-finite value NaN at row 0, column 0"),
+    (lambda b: b.observe(np.full((1, D), 1e200)), "overflow", "row 0 has squared norm"),
+    (lambda b: b.observe(np.ones((0, D))), "empty_batch", "at least one embedding"),
+    (lambda b: b.observe(np.ones((2, D)), [1]), "bad_env_ids", "1 env ids for 2 rows"),
+    (lambda b: b.observe(np.ones((2, D)), [1, -1]), "bad_env_ids", ">= 0"),
+    (lambda b: b.observe_rollout(np.ones((2, 2, D)), np.ones((2, 3))), "bad_rollout", "observed must have"),
+    (lambda b: b.load_state_dict({"state": b"nonsense"}), "invalid_state", "bad magic"),
+]
+
+
+@pytest.mark.parametrize("call", BAD_CALLS, ids=[code for _, code, _ in BAD_CALLS])
+@pytest.mark.parametrize("backend", ["embedded", "server"])
+def test_both_backends_refuse_with_the_same_code_and_message(server, backend, call):
+    bad, code, message = call
+    remote = {} if backend == "embedded" else {"backend": server.address, "run": f"codes-{code}"}
+    bonus = litee.Bonus(D, **remote)
+    before = bonus.state_dict()["state"]
+    with pytest.raises(litee.LiteeError, match=re.escape(message)) as caught:
+        bad(bonus)
+    assert caught.value.code == code
+    assert bonus.state_dict()["state"] == before
+
+
+@pytest.mark.parametrize("backend", ["embedded", "server"])
+def test_settings_are_checked_by_the_engine_on_both_backends(server, backend):
+    remote = {} if backend == "embedded" else {"backend": server.address, "run": "settings"}
+    for settings, message in [
+        ({"ridg": 1.0}, 'no field "ridg"; the fields are dim, ridge, alpha'),
+        ({"ridge": -1.0}, "ridge must be finite and > 0, got -1"),
+        ({"alpha": "big"}, "alpha must be a number, got big"),
+        ({"mode": "greedy"}, 'mode must be one of ucb, ts, got "greedy"'),
+    ]:
+        with pytest.raises(litee.LiteeError, match=re.escape(message)) as caught:
+            litee.Bonus(D, **settings, **remote)
+        assert caught.value.code == "invalid_config"
+    bonus = litee.Bonus(D, alpha=0.25, **remote)
+    assert bonus.config == {**litee._engine.config(D), "alpha": 0.25}
+    assert list(bonus.config) == list(litee._engine.CONFIG_FIELDS)
+
+
+def test_from_state_restores_a_run_config_and_all():
+    bonus = litee.Bonus(D, mode="ts", scope="episode", seed=5)
+    rng = np.random.default_rng(2)
+    bonus.observe(rng.normal(size=(6, D)), [0, 1, 0, 2, 1, 0])
+    restored = litee.Bonus.from_state(bonus.state_dict())
+    assert restored.config == bonus.config
+    probe = rng.normal(size=(3, D))
+    assert same(restored.observe(probe, [0, 1, 9]), bonus.observe(probe, [0, 1, 9]))
+    with pytest.raises(litee.LiteeError, match="expected the dict returned by state_dict") as caught:
+        litee.Bonus.from_state({"nope": 1})
+    assert caught.value.code == "invalid_state"
+
+
+def test_the_version_is_cargos():
+    cargo = (Path(__file__).resolve().parents[2] / "Cargo.toml").read_text()
+    assert f'version = "{litee.__version__}"' in cargo
+    assert litee.__version__ == importlib.metadata.version("litee")
 
 
 def test_a_huge_finite_row_is_refused_and_the_server_serves_everyone(tmp_path):
