@@ -21,7 +21,7 @@ The cost is the paired ratio litee / off - 1 of each pair, mean and 95% CI
 from __future__ import annotations
 
 import argparse
-import re
+import json
 import subprocess
 import sys
 import tempfile
@@ -45,17 +45,17 @@ def start(example: str, litee: list[str], folder: Path) -> subprocess.Popen:
     script, *args = RUNS[example]
     folder.mkdir(parents=True)
     with open(folder / "log.txt", "w") as log:
-        command = [sys.executable, str(ROOT / "examples" / f"{script}.py"), *args, *litee]
+        command = [sys.executable, str(ROOT / "examples" / f"{script}.py"), *args, *litee, "--output", str(folder)]
         return subprocess.Popen(command, cwd=folder, stdout=log, stderr=subprocess.STDOUT)
 
 
 def steps_per_second(run: subprocess.Popen, folder: Path) -> float:
     code = run.wait()
-    log = (folder / "log.txt").read_text()
-    found = re.search(r"\((\d+) steps/s\)", log)
-    if code != 0 or found is None:
+    summary = folder / "summary.json"
+    if code != 0 or not summary.exists():
+        log = (folder / "log.txt").read_text()
         raise RuntimeError(f"{' '.join(run.args)} failed (exit status {code}):\n{log[-2000:]}")
-    return float(found.group(1))
+    return float(json.loads(summary.read_text())["steps_per_second"])
 
 
 def measure_pair(example: str, folder: Path, together: bool) -> tuple[float, float]:

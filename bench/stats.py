@@ -5,13 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-# Two-sided 95% Student t quantiles by degrees of freedom; the normal 1.96 past the table.
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+from scipy import stats
 
 
 def t95(dof: float) -> float:
-    return T95.get(int(dof), 1.96) if dof >= 1 else float("nan")
+    """The two-sided 95% Student t quantile for `dof` degrees of freedom, fractional ones included."""
+    return float(stats.t.ppf(0.975, dof)) if dof > 0 else float("nan")
 
 
 def mean_ci(samples: np.ndarray) -> tuple[float, float]:
@@ -24,7 +23,7 @@ def mean_ci(samples: np.ndarray) -> tuple[float, float]:
 
 
 def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """Mean difference a - b and its 95% half-width (Welch's t)."""
+    """Mean difference a - b and its 95% half-width (Welch's t, with its fractional dof)."""
     va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
     se = math.sqrt(va + vb)
     dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)) if se > 0 else len(a) + len(b) - 2

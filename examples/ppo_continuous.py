@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import random
 import time
@@ -289,6 +290,20 @@ def main(argv=None):
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
         print(f"  litee settings:  {args.litee_preset} preset, as used: {args.litee_config}")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
+    summary = {  # what the study runner, the benches and the tests read
+        "example": "ppo_continuous",
+        "env_id": args.env_id,
+        "litee": args.litee,
+        "seed": args.seed,
+        "steps": global_step,
+        "seconds": elapsed,
+        "steps_per_second": global_step / elapsed,
+        "episodic_return": float(np.mean(recent_returns)) if recent_returns else None,
+        "return_episodes": len(recent_returns),
+        "bonus": None if bonus is None else {**bonus.stats(), "config": bonus.config},
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  summary:         {run_dir / 'summary.json'}")
     last_rollout = {"obs": obs, "dones": dones, "next_phis": next_phis}
     return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns), "last_rollout": last_rollout}
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import random
 import time
@@ -325,6 +326,20 @@ def main(argv=None):
         share = head.num_parameters() / agent_parameters
         print(f"  litee+ head:     {head.num_parameters()} parameters ({share:.1%} of the agent's {agent_parameters})")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
+    summary = {  # what the study runner, the benches and the tests read
+        "example": "ppo_sparse",
+        "env_id": args.env_id,
+        "litee": args.variant,
+        "seed": args.seed,
+        "steps": global_step,
+        "seconds": elapsed,
+        "steps_per_second": global_step / elapsed,
+        "episodic_return": float(np.mean(recent_returns)) if recent_returns else None,
+        "return_episodes": len(recent_returns),
+        "bonus": None if bonus is None else {**bonus.stats(), "config": bonus.config},
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  summary:         {run_dir / 'summary.json'}")
     last_rollout = {"true_next_obs": true_next_obs, "next_phis": next_phis}
     return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns), "last_rollout": last_rollout}
 

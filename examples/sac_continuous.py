@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import random
 import time
@@ -196,7 +197,8 @@ def main(argv=None):
             with torch.no_grad():
                 s_next = torch.as_tensor(next_obs, dtype=torch.float32).unsqueeze(0)
                 _, _, a_next = actor.get_action(s_next)
-                added = float(bonus.observe(qf1.embedding(s_next, a_next).numpy()).reward[0])
+                # One env, id 0 (which "episode" scope needs; "run" scope ignores it).
+                added = float(bonus.observe(qf1.embedding(s_next, a_next).numpy(), [0]).reward[0])
             reward, window_bonus = reward + added, window_bonus + added
         buffer.add(obs, action, reward, next_obs, float(terminated))
         if "episode" in info:
@@ -205,6 +207,8 @@ def main(argv=None):
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
+            if bonus is not None:
+                bonus.end_episodes([0])  # "episode" scope: the next episode starts from lambda*I
 
         if global_step > args.learning_starts:
             b_obs, b_actions, b_rewards, b_next_obs, b_terminated = buffer.sample(args.batch_size)
@@ -272,6 +276,20 @@ def main(argv=None):
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
         print(f"  litee settings:  {args.litee_preset} preset, as used: {args.litee_config}")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
+    summary = {  # what the study runner, the benches and the tests read
+        "example": "sac_continuous",
+        "env_id": args.env_id,
+        "litee": args.litee,
+        "seed": args.seed,
+        "steps": args.total_timesteps,
+        "seconds": elapsed,
+        "steps_per_second": args.total_timesteps / elapsed,
+        "episodic_return": float(np.mean(recent_returns)) if recent_returns else None,
+        "return_episodes": len(recent_returns),
+        "bonus": None if bonus is None else {**bonus.stats(), "config": bonus.config},
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  summary:         {run_dir / 'summary.json'}")
     return {"buffer": buffer, "bonus": bonus, "recent_returns": list(recent_returns)}
 
 

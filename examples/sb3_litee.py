@@ -13,8 +13,10 @@ returns it logs are the env's own.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,6 +33,7 @@ def main(argv=None):
     p.add_argument("--env-id", default="Swimmer-v5")
     p.add_argument("--total-timesteps", type=int, default=100_000)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__sb3-<algo>__<seed>)")
     litee.presets.add_arguments(p, "dense")
     args = p.parse_args(argv)
     config = litee.presets.from_arguments(args)  # None for --litee off
@@ -58,9 +61,27 @@ def main(argv=None):
     steps = model.num_timesteps
     print(f"  steps:           {steps} in {elapsed:.0f}s ({steps / elapsed:.0f} steps/s)")
     print(f"  episodic return: {final} (mean of the last {len(returns)} episodes, extrinsic)")
-    if config is not None:
-        stats = (callback or model.get_env()).bonus.stats()
+    bonus = None if config is None else (callback or model.get_env()).bonus
+    if bonus is not None:
+        stats = bonus.stats()
         print(f"  litee:           {stats['rows']} embeddings, last mean bonus {stats['last_mean_bonus']:.4f}")
+    run_dir = args.output or Path("runs") / f"{args.env_id}__sb3-{args.algo}__{args.seed}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    summary = {  # what the study runner, the benches and the tests read
+        "example": "sb3_litee",
+        "env_id": args.env_id,
+        "algo": args.algo,
+        "litee": variant,
+        "seed": args.seed,
+        "steps": steps,
+        "seconds": elapsed,
+        "steps_per_second": steps / elapsed,
+        "episodic_return": float(np.mean(returns)) if returns else None,
+        "return_episodes": len(returns),
+        "bonus": None if bonus is None else {**bonus.stats(), "config": bonus.config},
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"  summary:         {run_dir / 'summary.json'}")
 
 
 if __name__ == "__main__":

@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
-import re
 import subprocess
 import sys
 import time
@@ -130,10 +130,10 @@ def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> 
     return variant, seed, code
 
 
-def read_wall(log: Path) -> float:
-    """The training wall time the example printed in its summary (nan for an unfinished run)."""
-    found = re.search(r"^  steps: +\d+ in (\d+)s", log.read_text(errors="replace"), re.MULTILINE)
-    return float(found.group(1)) if found else float("nan")
+def read_wall(run: Path) -> float:
+    """The training wall time from the run's summary.json (nan for an unfinished run)."""
+    summary = run / "summary.json"
+    return float(json.loads(summary.read_text())["seconds"]) if summary.exists() else float("nan")
 
 
 def read_invocation(run: Path) -> str | None:
@@ -171,7 +171,7 @@ def report(name: str, task: dict, folder: Path) -> str:
     for variant in task["variants"]:
         curves, final, auc, sps, wall, seeds = [], [], [], {}, [], []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
-            seconds = read_wall(path.parent / "log.txt")
+            seconds = read_wall(path.parent)
             if math.isnan(seconds):
                 print(f"skipping {path.parent.name}: it did not finish", file=sys.stderr)
                 continue
@@ -259,7 +259,7 @@ def main() -> None:
             for future in futures:
                 variant, seed, code = future.result()
                 log = folder / f"{variant}__{seed}" / "log.txt"
-                status = f"{read_wall(log):.0f} s ok" if code == 0 else f"FAILED ({code}), see {log}"
+                status = f"{read_wall(log.parent):.0f} s ok" if code == 0 else f"FAILED ({code}), see {log}"
                 print(f"{args.task} {variant} seed {seed}: {status}", flush=True)
     print(report(args.task, task, folder))
 

@@ -2,6 +2,7 @@
 
 import csv
 import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -9,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+import litee
 
 from sidecar import Server
 
@@ -35,7 +38,14 @@ def test_ppo_continuous_trains_and_writes_its_curve(tmp_path, mode):
         check=True,
     )
     assert "Swimmer-v5, PPO, litee=" + mode in run.stdout
-    assert ("litee:" in run.stdout) == (mode != "off")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["example"] == "ppo_continuous" and summary["litee"] == mode and summary["steps"] == 2048
+    assert summary["seconds"] > 0 and summary["steps_per_second"] == pytest.approx(2048 / summary["seconds"])
+    if mode == "off":
+        assert summary["bonus"] is None
+    else:
+        # Swimmer's 1000-step episodes: each reset step is no transition.
+        assert summary["bonus"]["rows"] == 2048 - 2048 // 1000 and summary["bonus"]["config"]["mode"] == mode
     with open(tmp_path / "curve.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["global_step"]) for r in rows] == [1024, 2048]
@@ -110,6 +120,25 @@ def test_off_policy_examples_store_the_bonus_in_the_replay_buffer(tmp_path, name
     assert all(float(r["litee_bonus"]) > 0 for r in rows)
 
 
+@pytest.mark.parametrize("name", ["sac_continuous", "td3_continuous"])
+def test_off_policy_examples_honour_episode_scope(tmp_path, name):
+    example = load_example(name)
+    # Pendulum's episodes are 200 steps; no learning, so both runs see the same transitions.
+    common = ["--env-id", "Pendulum-v1", "--total-timesteps", "450", "--learning-starts", "450", "--no-progress"]
+    runs = {
+        scope: example.main([*common, "--litee-scope", scope, "--output", str(tmp_path / scope)])
+        for scope in ["run", "episode"]
+    }
+    off = example.main([*common, "--litee", "off", "--output", str(tmp_path / "off")])
+    added = {scope: run["buffer"].rewards[:450] - off["buffer"].rewards[:450] for scope, run in runs.items()}
+    # The first episode is the same in both scopes. Later ones start from lambda*I again in
+    # "episode" scope, a matrix with fewer rows than the run's, so every bonus is larger.
+    np.testing.assert_array_equal(added["episode"][:200], added["run"][:200])
+    assert np.all(added["episode"][200:] > added["run"][200:])
+    assert added["episode"][200] > 1.5 * added["run"][200] and added["episode"][400] > 1.5 * added["run"][400]
+    assert runs["episode"]["bonus"].stats()["rows"] == 450
+
+
 @pytest.mark.parametrize("variant", [["--litee", "off"], ["--litee", "ts"], ["--litee", "ts", "--litee-plus"]])
 def test_ppo_sparse_trains_on_minigrid(tmp_path, variant):
     args = ["--total-timesteps", "2048", "--num-envs", "4", "--num-steps", "256", "--output", str(tmp_path)]
@@ -146,9 +175,9 @@ def test_examples_run_against_a_litee_server(tmp_path):
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
-def test_sb3_example(algo):
+def test_sb3_example(algo, tmp_path):
     steps = "512" if algo == "ppo" else "200"
-    args = ["--algo", algo, "--env-id", "Pendulum-v1", "--total-timesteps", steps]
+    args = ["--algo", algo, "--env-id", "Pendulum-v1", "--total-timesteps", steps, "--output", str(tmp_path)]
     run = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "sb3_litee.py"), *args],
         capture_output=True,
@@ -156,7 +185,11 @@ def test_sb3_example(algo):
         timeout=600,
         check=True,
     )
-    assert f"SB3 {algo.upper()}, litee=ucb" in run.stdout and " embeddings, " in run.stdout
+    assert f"SB3 {algo.upper()}, litee=ucb" in run.stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["algo"] == algo and summary["steps"] >= int(steps)
+    assert summary["bonus"]["rows"] == summary["steps"]
+    assert summary["bonus"]["config"]["alpha"] == litee.presets.dense()["alpha"]
 
 
 def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
@@ -185,6 +218,8 @@ def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
     for variant in ["off", "litee"]:
         for seed in [1, 2]:
             assert (folder / f"{variant}__{seed}" / "curve.csv").stat().st_size > 0
+            summary = json.loads((folder / f"{variant}__{seed}" / "summary.json").read_text())
+            assert summary["steps"] == 2048 and summary["seed"] == seed
             assert f"swimmer-ppo {variant} seed {seed}:" in run.stdout
     assert (folder / "curves.png").stat().st_size > 0
     rows = [
