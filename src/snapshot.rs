@@ -22,6 +22,7 @@ pub const EXTENSION: &str = "litee";
 const SNAPSHOT: Frame = Frame {
     magic: b"LTRUN\0",
     version: SNAPSHOT_VERSION,
+    oldest: SNAPSHOT_VERSION,
     what: "a litee snapshot",
     kind: "snapshot",
 };
@@ -53,7 +54,7 @@ pub fn encode(name: &str, engine: &Engine) -> io::Result<Vec<u8>> {
 
 /// Decodes a snapshot into its run name and engine, or says what is wrong.
 pub fn decode(bytes: &[u8]) -> Result<(String, Engine), String> {
-    let rest = SNAPSHOT.decode(bytes)?;
+    let (_, rest) = SNAPSHOT.decode(bytes)?;
     let name_len = match rest {
         [a, b, ..] => usize::from(u16::from_le_bytes([*a, *b])),
         _ => return Err("truncated run name".into()),

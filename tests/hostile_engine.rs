@@ -140,39 +140,29 @@ fn framed(value: &Value) -> Vec<u8> {
     bytes
 }
 
-/// Mutable access to a MessagePack array's items.
-trait Items {
-    fn items(&mut self) -> &mut Vec<Value>;
-}
-
-impl Items for Value {
-    fn items(&mut self) -> &mut Vec<Value> {
-        match self {
-            Value::Array(items) => items,
-            other => panic!("not an array: {other:?}"),
-        }
-    }
-}
-
-/// The run-scope covariance's fields: `[exact, factor, pending, solved, small]`.
-fn covariance(value: &mut Value) -> &mut Vec<Value> {
-    let matrices = &mut value.items()[1];
-    let Value::Map(entries) = matrices else {
-        panic!("matrices are not an enum map: {matrices:?}")
+/// Mutable access to a field of a MessagePack map.
+fn field<'a>(value: &'a mut Value, name: &str) -> &'a mut Value {
+    let Value::Map(entries) = value else {
+        panic!("not a map: {value:?}")
     };
-    entries[0].1.items()
+    let entry = entries
+        .iter_mut()
+        .find(|(key, _)| key.as_str() == Some(name))
+        .unwrap_or_else(|| panic!("no field {name}"));
+    &mut entry.1
 }
 
-/// The entries of a serialised `DMatrix` (data, then its shape).
-fn matrix_data(matrix: &mut Value) -> &mut Vec<Value> {
-    matrix.items()[0].items()
+/// The run-scope matrix of a state: `{anchor, pending}`.
+fn matrix(value: &mut Value) -> &mut Value {
+    field(field(value, "matrices"), "Run")
 }
 
-fn set_diagonal(matrix: &mut Value, dim: usize, value: f64) {
-    let data = matrix_data(matrix);
-    for i in 0..dim {
-        data[i * dim + i] = Value::F64(value);
-    }
+/// Sets the `index`th little-endian `f64` of a bin field.
+fn set_f64(bin: &mut Value, index: usize, to: f64) {
+    let Value::Binary(bytes) = bin else {
+        panic!("not a bin: {bin:?}")
+    };
+    bytes[index * 8..(index + 1) * 8].copy_from_slice(&to.to_le_bytes());
 }
 
 #[test]
@@ -190,7 +180,10 @@ fn a_crafted_negative_anchor_is_refused_on_import() {
     let dim = 4;
     let engine = Engine::new(Config::new(dim)).unwrap();
     let mut value = state_value(&engine);
-    set_diagonal(&mut covariance(&mut value)[0], dim, -1e6);
+    let anchor = field(matrix(&mut value), "anchor");
+    for i in 0..dim {
+        set_f64(anchor, i * dim + i, -1e6);
+    }
     let bytes = framed(&value);
     let err = within_deadline(move || Engine::import(&bytes).unwrap_err());
     assert_eq!(err.code(), "invalid_state");
@@ -199,22 +192,22 @@ fn a_crafted_negative_anchor_is_refused_on_import() {
 
 #[test]
 fn a_crafted_anchor_that_is_not_positive_definite_is_refused() {
-    // Diagonal at the ridge, every off-diagonal entry 10: indefinite, with a
-    // factor copied from a real run so only the factorisation check catches it.
+    // Diagonal at the ridge, every off-diagonal entry 10: indefinite, and
+    // far from positive definite, unlike any anchor rounding could give.
     let dim = 4;
     let engine = Engine::new(Config::new(dim)).unwrap();
     let mut value = state_value(&engine);
-    let data = matrix_data(&mut covariance(&mut value)[0]);
+    let anchor = field(matrix(&mut value), "anchor");
     for i in 0..dim {
         for j in 0..dim {
             if i != j {
-                data[j * dim + i] = Value::F64(10.0);
+                set_f64(anchor, j * dim + i, 10.0);
             }
         }
     }
     let bytes = framed(&value);
     let err = within_deadline(move || Engine::import(&bytes).unwrap_err());
-    assert!(err.to_string().contains("not the factorisation"), "{err}");
+    assert!(err.to_string().contains("not positive definite"), "{err}");
 }
 
 #[test]
@@ -222,15 +215,19 @@ fn crafted_pending_rows_or_huge_entries_are_refused() {
     let dim = 4;
     let mut engine = Engine::new(Config::new(dim)).unwrap();
     engine.observe(&ordinary_rows(3, dim), None).unwrap();
-    // A pending row changed without its solved row.
+    // A pending row past the row limit.
     let mut value = state_value(&engine);
-    let pending = covariance(&mut value)[2].items();
-    pending[0] = Value::F64(0.123);
+    set_f64(field(matrix(&mut value), "pending"), 0, 1e60);
     let err = Engine::import(&framed(&value)).unwrap_err();
-    assert!(err.to_string().contains("do not match"), "{err}");
+    assert!(err.to_string().contains("over the row limit"), "{err}");
+    // A pending row that is not whole f64 values.
+    let mut value = state_value(&engine);
+    *field(matrix(&mut value), "pending") = Value::Binary(vec![0; 12]);
+    let err = Engine::import(&framed(&value)).unwrap_err();
+    assert!(err.to_string().contains("not whole f64"), "{err}");
     // An anchor entry past the trace limit.
     let mut value = state_value(&engine);
-    matrix_data(&mut covariance(&mut value)[0])[1] = Value::F64(1e300);
+    set_f64(field(matrix(&mut value), "anchor"), 1, 1e300);
     let err = Engine::import(&framed(&value)).unwrap_err();
     assert!(err.to_string().contains("entry over"), "{err}");
 }
@@ -240,7 +237,7 @@ fn crafted_moments_out_of_range_are_refused() {
     let mut engine = Engine::new(Config::new(2)).unwrap();
     engine.observe(&[0.5, 0.5], None).unwrap();
     let mut value = state_value(&engine);
-    value.items()[2].items()[1] = Value::F64(1e300);
+    *field(field(&mut value, "moments"), "var") = Value::F64(1e300);
     let err = Engine::import(&framed(&value)).unwrap_err();
     assert!(err.to_string().contains("moments"), "{err}");
 }
@@ -250,7 +247,7 @@ fn the_row_counter_never_wraps() {
     let mut engine = Engine::new(Config::new(2)).unwrap();
     engine.observe(&[0.5, 0.5], None).unwrap();
     let mut value = state_value(&engine);
-    value.items()[5] = Value::from(u64::MAX);
+    *field(&mut value, "rows") = Value::from(u64::MAX);
     let mut engine = Engine::import(&framed(&value)).unwrap();
     let state = engine.export().unwrap();
     let err = engine.observe(&[0.5, 0.5], None).unwrap_err();

@@ -19,7 +19,6 @@
 //! the same as if it came alone, so batching never changes a result.
 
 use nalgebra::DMatrix;
-use serde::{Deserialize, Serialize};
 
 use super::kernels::{
     cholesky_in_place, dot, forward_solve, lower_rank_update, lower_solve_rows,
@@ -68,9 +67,14 @@ pub fn prior_trace(dim: usize, ridge: f64) -> f64 {
 /// absolute row sum, which makes the matrix strictly diagonally dominant
 /// (Gershgorin), so this always ends with a factor.
 fn factorize(exact: &DMatrix<f64>) -> DMatrix<f64> {
+    factorize_counting(exact).0
+}
+
+/// [`factorize`], and how many shifts it took (0: none).
+fn factorize_counting(exact: &DMatrix<f64>) -> (DMatrix<f64>, usize) {
     let mut factor = exact.clone();
     if cholesky_in_place(&mut factor) {
-        return factor;
+        return (factor, 0);
     }
     let dim = exact.nrows();
     let entry = |i: usize, j: usize| exact[(i.max(j), i.min(j))].abs();
@@ -86,17 +90,17 @@ fn factorize(exact: &DMatrix<f64>) -> DMatrix<f64> {
         cholesky_in_place(factor)
     };
     let mut shift = 1e-12 * exact.diagonal().max();
-    for _ in 0..SHIFT_TRIES {
+    for tries in 1..=SHIFT_TRIES {
         if shift >= dominant {
             break;
         }
         if shifted(&mut factor, shift) {
-            return factor;
+            return (factor, tries);
         }
         shift *= 100.0;
     }
     shifted(&mut factor, dominant);
-    factor
+    (factor, SHIFT_TRIES + 1)
 }
 
 /// The sum of the diagonal of `exact`, in index order.
@@ -149,7 +153,7 @@ fn store_transposed(rows: &[f64], n: usize, table: &mut [f64], stride: usize, ba
 }
 
 /// The state of one design matrix.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone)]
 pub struct Covariance {
     /// `A₀ = λI + Σ φφᵀ` over every anchored row (lower triangle).
     exact: DMatrix<f64>,
@@ -162,9 +166,32 @@ pub struct Covariance {
     /// `S`, row-major `capacity×capacity`; its first `k` rows are set.
     small: Vec<f64>,
     /// `trace(A)`: the anchor's diagonal, then each pending row's `‖φ‖²`,
-    /// summed in that order. Derived, so an import recomputes it.
-    #[serde(skip)]
+    /// summed in that order.
     trace: f64,
+}
+
+/// Equal when every part a result can depend on is: the scratch beyond the
+/// pending rows (stale columns of `solved`, rows of `S` past `k`) is not.
+impl PartialEq for Covariance {
+    fn eq(&self, other: &Self) -> bool {
+        let live = |c: &Covariance| -> (Vec<f64>, Vec<f64>) {
+            let (k, capacity) = (c.pending_rows(), c.capacity());
+            let solved = c
+                .solved
+                .chunks_exact(capacity)
+                .flat_map(|line| line[..k].iter().copied())
+                .collect();
+            let small = (0..k)
+                .flat_map(|r| c.small[r * capacity..r * capacity + r + 1].iter().copied())
+                .collect();
+            (solved, small)
+        };
+        self.exact == other.exact
+            && self.factor == other.factor
+            && self.pending == other.pending
+            && self.trace.to_bits() == other.trace.to_bits()
+            && live(self) == live(other)
+    }
 }
 
 impl Covariance {
@@ -283,97 +310,76 @@ impl Covariance {
         self.trace = anchor_trace(&self.exact);
     }
 
-    /// Checks that deserialised parts fit together and are a state this
-    /// engine could have reached, so a crafted state can never make later
-    /// calls panic, loop or leave float64: the anchor's diagonal is at least
-    /// `ridge`, the factor is this engine's own factorisation of the anchor
-    /// (so the anchor is positive definite), the trace is within
-    /// [`MAX_TRACE`], and the pending rows' solved rows and `S` are what
-    /// observing them again from the anchor gives. Sets the derived trace.
-    pub(crate) fn restore(&mut self, dim: usize, ridge: f64) -> Result<()> {
+    /// The anchor (`d×d`, column-major) and the rows since it: all a saved
+    /// state needs of this matrix.
+    pub(crate) fn parts(&self) -> (&[f64], &[f64]) {
+        (self.exact.as_slice(), &self.pending)
+    }
+
+    /// The matrix with this anchor and these rows since it, as a saved state
+    /// holds them: checked to be a state this engine could have reached, so
+    /// that a crafted state can never make later calls panic, loop or leave
+    /// float64 (the anchor finite, its diagonal at least `ridge`, its entries
+    /// and the trace within [`MAX_TRACE`], every row within the row limit,
+    /// the anchor's factor with no pivot too small), then rebuilt by the
+    /// arithmetic that made it: the anchor factored, the rows observed again.
+    pub(crate) fn rebuild(
+        dim: usize,
+        ridge: f64,
+        anchor: Vec<f64>,
+        pending: Vec<f64>,
+    ) -> Result<Self> {
         let invalid = |what: &str| Err(Error::InvalidState(format!("covariance {what}")));
-        let capacity = pending_capacity(dim);
-        let square = |m: &DMatrix<f64>| m.nrows() == dim && m.ncols() == dim;
-        if !square(&self.exact) || !square(&self.factor) {
-            return invalid(&format!("matrices are not {dim}x{dim}"));
+        if anchor.len() != dim * dim {
+            return invalid(&format!("anchor is not {dim}x{dim}"));
         }
-        let rows = self.pending.len();
-        if !rows.is_multiple_of(dim)
-            || rows >= capacity * dim
-            || self.solved.len() != dim * capacity
-            || self.small.len() != capacity * capacity
-        {
+        if !pending.len().is_multiple_of(dim) {
             return invalid("has malformed pending rows");
         }
-        let finite = [
-            self.exact.as_slice(),
-            self.factor.as_slice(),
-            &self.pending,
-            &self.solved,
-            &self.small,
-        ]
-        .iter()
-        .all(|part| part.iter().all(|v| v.is_finite()));
-        if !finite {
+        if !anchor.iter().chain(&pending).all(|v| v.is_finite()) {
             return invalid("has non-finite entries");
         }
-        if (0..dim).any(|i| self.exact[(i, i)] < ridge) {
+        let exact = DMatrix::from_vec(dim, dim, anchor);
+        if (0..dim).any(|i| exact[(i, i)] < ridge) {
             return invalid("anchor has a diagonal entry below the ridge");
         }
-        if self.exact.iter().any(|v| v.abs() > MAX_TRACE) {
+        if exact.iter().any(|v| v.abs() > MAX_TRACE) {
             return invalid(&format!("anchor has an entry over {MAX_TRACE:e}"));
         }
-        if (0..dim).any(|i| self.factor[(i, i)].powi(2) < MIN_PIVOT_OVER_RIDGE * ridge) {
-            return invalid("factor has a pivot too small for its ridge");
-        }
         let row_limit = MAX_NORM_OVER_RIDGE * ridge;
-        if self
-            .pending
+        if pending
             .chunks_exact(dim)
             .any(|phi| squared_norm(phi) > row_limit)
         {
             return invalid("has a pending row over the row limit");
         }
-        let trace = self
-            .pending
+        let trace = pending
             .chunks_exact(dim)
-            .fold(anchor_trace(&self.exact), |t, phi| t + squared_norm(phi));
+            .fold(anchor_trace(&exact), |t, phi| t + squared_norm(phi));
         if trace > MAX_TRACE {
             return invalid(&format!("trace {trace:e} is over the limit {MAX_TRACE:e}"));
         }
-        if factorize(&self.exact) != self.factor {
-            return invalid("factor is not the factorisation of its anchor");
+        // Rounding can leave a real anchor a hair short of positive
+        // definite, which the first, smallest shift cures; an anchor that
+        // needs more was never summed from rows.
+        let (factor, shifts) = factorize_counting(&exact);
+        if shifts > 1 {
+            return invalid("anchor is not positive definite");
         }
-        let mut replayed = Covariance {
-            exact: self.exact.clone(),
-            factor: self.factor.clone(),
-            pending: Vec::with_capacity(rows),
+        if (0..dim).any(|i| factor[(i, i)].powi(2) < MIN_PIVOT_OVER_RIDGE * ridge) {
+            return invalid("anchor's factor has a pivot too small for its ridge");
+        }
+        let capacity = pending_capacity(dim);
+        let mut cov = Covariance {
+            trace: anchor_trace(&exact),
+            exact,
+            factor,
+            pending: Vec::with_capacity(pending.len()),
             solved: vec![0.0; dim * capacity],
             small: vec![0.0; capacity * capacity],
-            trace: anchor_trace(&self.exact),
         };
-        replayed.observe(&self.pending, &mut Vec::new());
-        let k = rows / dim;
-        let live_columns = |c: &Covariance| -> Vec<f64> {
-            c.solved
-                .chunks_exact(capacity)
-                .flat_map(|line| line[..k].iter().copied())
-                .collect()
-        };
-        let live_small = |c: &Covariance| -> Vec<f64> {
-            (0..k)
-                .flat_map(|r| c.small[r * capacity..r * capacity + r + 1].iter().copied())
-                .collect()
-        };
-        if replayed.pending != self.pending
-            || replayed.exact != self.exact
-            || live_columns(&replayed) != live_columns(self)
-            || live_small(&replayed) != live_small(self)
-        {
-            return invalid("pending rows do not match their solved rows");
-        }
-        self.trace = trace;
-        Ok(())
+        cov.observe(&pending, &mut Vec::new());
+        Ok(cov)
     }
 }
 

@@ -63,7 +63,7 @@ pub struct Stats {
 }
 
 /// The design matrices of a run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) enum Matrices {
     /// `run` scope: one matrix.
     Run(Covariance),
@@ -71,8 +71,8 @@ pub(crate) enum Matrices {
     Episode(BTreeMap<u64, Covariance>),
 }
 
-/// One run's whole state.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// One run's whole state (`state.rs` saves and restores it).
+#[derive(Debug, Clone, PartialEq)]
 pub struct Engine {
     pub(crate) config: Config,
     pub(crate) matrices: Matrices,

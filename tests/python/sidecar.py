@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -61,8 +62,14 @@ class Server:
         self._reader.join(5)
         return code
 
-    def logged(self, text: str) -> bool:
-        return any(text in line for line in self.log)
+    def logged(self, text: str, wait: float = 5.0) -> bool:
+        """Whether the server logged a line containing `text`, waiting up to `wait` s for the log reader."""
+        deadline = time.monotonic() + wait
+        while not any(text in line for line in self.log):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.05)
+        return True
 
     def __enter__(self) -> Server:
         return self
