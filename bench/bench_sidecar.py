@@ -19,9 +19,9 @@ DEALER/ROUTER echo between two Python processes.
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -46,17 +46,17 @@ def pin(core: int) -> None:
 
 def start_server(ipc_path: str) -> tuple[subprocess.Popen, dict[str, str]]:
     process = subprocess.Popen(
-        [str(BINARY), "--bind", f"ipc://{ipc_path}", "--bind", "tcp://127.0.0.1:*", "--log-level", "info"],
+        [str(BINARY), "--bind", f"ipc://{ipc_path}", "--bind", "tcp://127.0.0.1:*", "--log-format", "json"],
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=lambda: pin(1),
     )
     endpoints = {}
     for line in process.stderr:
-        found = re.search(r"listening endpoint=(\S+)", line)
-        if found:
-            endpoints[found.group(1).split(":")[0]] = found.group(1)
-        if " ready " in line:
+        fields = json.loads(line)["fields"]
+        if fields["message"] == "listening":
+            endpoints[fields["endpoint"].split(":")[0]] = fields["endpoint"]
+        if fields["message"] == "ready":
             break
     return process, endpoints
 

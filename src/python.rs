@@ -16,6 +16,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 
 use crate::config::{Kind, Value, FIELDS};
+use crate::engine::StatValue;
 use crate::{Bonuses, Config, Engine, Error, FlagsBuf, Rollout};
 
 create_exception!(
@@ -306,15 +307,14 @@ impl PyEngine {
 
     /// Rows seen, live matrices and the last batch's figures, as a dict.
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let s = self.lock().stats();
+        let stats = self.lock().stats();
         let dict = PyDict::new(py);
-        dict.set_item("rows", s.rows)?;
-        dict.set_item("matrices", s.matrices)?;
-        dict.set_item("bonus_std", s.bonus_std)?;
-        dict.set_item("last_mean_bonus", s.last_mean_bonus)?;
-        dict.set_item("last_max_bonus", s.last_max_bonus)?;
-        dict.set_item("last_mean_reward", s.last_mean_reward)?;
-        dict.set_item("bytes", s.bytes)?;
+        for (name, value) in stats.entries() {
+            match value {
+                StatValue::Count(n) => dict.set_item(name, n)?,
+                StatValue::Real(x) => dict.set_item(name, x)?,
+            }
+        }
         Ok(dict)
     }
 

@@ -372,3 +372,20 @@ fn a_rollout_that_would_overflow_a_trace_late_is_refused_whole() {
     let out = episodic.observe_rollout(&rollout).unwrap();
     assert!(out.reward.iter().all(|r| r.is_finite()));
 }
+
+#[test]
+fn stats_entries_name_every_wire_field_in_order() {
+    // The Python dict is built from `entries`, the protocol's map by serde:
+    // one list of names for both.
+    let stats = Engine::new(Config::new(2)).unwrap().stats();
+    let bytes = rmp_serde::to_vec_named(&stats).unwrap();
+    let value = rmpv::decode::read_value(&mut &bytes[..]).unwrap();
+    let keys: Vec<&str> = value
+        .as_map()
+        .unwrap()
+        .iter()
+        .map(|(key, _)| key.as_str().unwrap())
+        .collect();
+    let names: Vec<&str> = stats.entries().iter().map(|(name, _)| *name).collect();
+    assert_eq!(keys, names);
+}

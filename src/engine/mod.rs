@@ -43,7 +43,8 @@ pub struct Bonuses {
     pub reward: Vec<f64>,
 }
 
-/// A summary of the run, cheap to compute.
+/// A summary of the run, cheap to compute; the protocol's `stats` map is
+/// this struct, field for field.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Stats {
     /// Rows observed since the run began.
@@ -60,6 +61,32 @@ pub struct Stats {
     pub last_mean_reward: f64,
     /// The most bytes the run's state holds (see [`Engine::bytes`]).
     pub bytes: u64,
+}
+
+/// A [`Stats`] field's value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StatValue {
+    /// A count.
+    Count(u64),
+    /// A figure.
+    Real(f64),
+}
+
+impl Stats {
+    /// Every field by name, in declaration (and protocol) order: what the
+    /// Python face turns into its dict.
+    pub fn entries(&self) -> [(&'static str, StatValue); 7] {
+        use StatValue::{Count, Real};
+        [
+            ("rows", Count(self.rows)),
+            ("matrices", Count(self.matrices as u64)),
+            ("bonus_std", Real(self.bonus_std)),
+            ("last_mean_bonus", Real(self.last_mean_bonus)),
+            ("last_max_bonus", Real(self.last_max_bonus)),
+            ("last_mean_reward", Real(self.last_mean_reward)),
+            ("bytes", Count(self.bytes)),
+        ]
+    }
 }
 
 /// The design matrices of a run.

@@ -3,6 +3,7 @@
 //! nothing of sockets; the ZeroMQ transport (`server`) feeds it bytes.
 
 mod error;
+mod handlers;
 pub mod protocol;
 pub mod replay;
 
@@ -12,17 +13,14 @@ use std::io;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use serde_bytes::ByteBuf;
 use tracing::{debug, error, info, warn};
 
-use crate::config::Scope;
-use crate::engine::{rollout_sides, Bonuses, Engine, FlagsBuf, Rollout};
+use crate::engine::Engine;
 use crate::error::quoted;
-use crate::runs::{Book, Limits, Opened, RunError, Runs};
+use crate::runs::{Book, Limits, Runs};
 use crate::snapshot;
 use protocol::{
-    decode, encode, f64_bytes, Header, Op, Reply, Request, RequestHead, RunInfo, WireConfig,
-    WireMemory, PROTOCOL_VERSION,
+    decode, encode, Header, Op, Reply, Request, RequestHead, WireMemory, PROTOCOL_VERSION,
 };
 
 /// The most a request grows when decoded: a one-byte MessagePack integer
@@ -112,13 +110,6 @@ impl Default for Settings {
             snapshot_every: SnapshotEvery::default(),
         }
     }
-}
-
-/// What a batch is for: a query, or an observe with its env ids.
-#[derive(Clone, Copy)]
-enum Use<'a> {
-    Query,
-    Observe(Option<&'a [u64]>),
 }
 
 /// Runs, their snapshots and the retry cache, behind one request handler.
@@ -256,306 +247,6 @@ impl Service {
         encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()))
     }
 
-    fn apply(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
-        let mut reply = Reply::ok(request.seq);
-        match op {
-            Op::Ping => {
-                reply.server = Some(format!("litee-server {}", env!("CARGO_PKG_VERSION")));
-            }
-            Op::Open => self.open(request, &mut reply)?,
-            Op::Observe | Op::Query => self.bonuses(op, request, &mut reply)?,
-            Op::ObserveRollout => self.rollout(request, &mut reply)?,
-            Op::EndEpisodes => {
-                let name = run_name(request)?;
-                let ids = field(&request.env_ids, "env_ids")?;
-                let engine = self.runs.get_mut(name)?;
-                engine.end_episodes(ids);
-                reply.rows = Some(engine.stats().rows);
-            }
-            Op::Stats => {
-                let engine = self.runs.get(run_name(request)?)?;
-                reply.stats = Some(engine.stats().into());
-                reply.memory = Some(self.memory());
-            }
-            Op::Snapshot => self.snapshot(request, &mut reply)?,
-            Op::ExportState => {
-                let engine = self.runs.get(run_name(request)?)?;
-                self.reserve(STATE_COPIES * engine.bytes(), "exporting this run")?;
-                reply.state = Some(ByteBuf::from(engine.export()?));
-            }
-            Op::ImportState => self.import_state(request, &mut reply)?,
-            Op::Close => self.close(request, &mut reply)?,
-            Op::ListRuns => {
-                let runs = self
-                    .runs
-                    .names()
-                    .filter_map(|name| {
-                        let engine = self.runs.get(name).ok()?;
-                        Some(RunInfo {
-                            name: name.to_string(),
-                            config: WireConfig::from_config(engine.config()),
-                            rows: engine.stats().rows,
-                            batches: self.runs.book(name).ok()?.batches,
-                            bytes: engine.bytes(),
-                        })
-                    })
-                    .collect();
-                reply.runs = Some(runs);
-                reply.memory = Some(self.memory());
-            }
-        }
-        Ok(reply)
-    }
-
-    fn open(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
-        let name = run_name(request)?;
-        // Without a config, `open` only attaches to an existing run.
-        let opened = match &request.config {
-            Some(config) => {
-                let config = config.to_config()?;
-                if self.runs.get(name).is_err() {
-                    let matrices = usize::from(config.scope == Scope::Run);
-                    let need = Engine::bytes_with(&config, matrices);
-                    self.reserve(need, format!("a run of dim {}", config.dim))?;
-                }
-                self.runs.open(name, config)?
-            }
-            None => self.runs.get(name).map(|_| Opened::Attached)?,
-        };
-        let engine = self.runs.get(name)?;
-        if opened == Opened::Created {
-            info!(run = %name, dim = engine.config().dim, "run created");
-        }
-        reply.opened = Some(
-            match opened {
-                Opened::Created => "created",
-                Opened::Attached => "attached",
-            }
-            .into(),
-        );
-        reply.config = Some(WireConfig::from_config(engine.config()));
-        reply.rows = Some(engine.stats().rows);
-        Ok(())
-    }
-
-    /// `observe` and `query`: a batch's bonuses.
-    fn bonuses(&mut self, op: Op, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
-        let name = run_name(request)?;
-        let embeddings = field(&request.embeddings, "embeddings")?;
-        let (count, dim) = embeddings.shape_checked().map_err(Refusal::BadEmbeddings)?;
-        let ids = request.env_ids.as_deref();
-        let update = op == Op::Observe;
-        let use_ = if update {
-            Use::Observe(ids)
-        } else {
-            Use::Query
-        };
-        let need = self.check_batch(name, count, dim, use_)?;
-        self.reserve(need, format!("a batch of {count} rows"))?;
-        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
-        let engine = self.runs.get_mut(name)?;
-        let out = if update {
-            engine.observe(&rows, ids)?
-        } else {
-            engine.query(&rows, ids)?
-        };
-        if update {
-            self.observed(name)?;
-        }
-        self.fill(name, reply, out)
-    }
-
-    /// `observe_rollout`: a whole rollout's bonuses, as if stepped through.
-    fn rollout(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
-        let name = run_name(request)?;
-        let embeddings = field(&request.embeddings, "embeddings")?;
-        let shape = embeddings
-            .any_shape_checked()
-            .map_err(Refusal::BadEmbeddings)?;
-        let [steps, envs, dim] = rollout_sides(&shape)?;
-        let ids: Vec<u64> = match &request.env_ids {
-            Some(ids) => ids.clone(),
-            None => (0..envs as u64).collect(),
-        };
-        let count = steps.saturating_mul(envs);
-        // Two flags per row besides the batch's own needs.
-        let need = self.check_batch(name, count, dim, Use::Observe(Some(&ids)))? + 2 * count as u64;
-        self.reserve(need, format!("a rollout of {count} rows"))?;
-        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
-        let read = |flags: &Option<protocol::WireFlags>, name: &str| {
-            flags.as_ref().map(|f| f.to_flags(name)).transpose()
-        };
-        let observed = read(&request.observed, "observed")?;
-        let episode_ends = read(&request.episode_ends, "episode_ends")?;
-        let rollout = Rollout {
-            shape: &[steps, envs, dim],
-            rows: &rows,
-            observed: observed.as_ref().map(FlagsBuf::as_flags),
-            episode_ends: episode_ends.as_ref().map(FlagsBuf::as_flags),
-            env_ids: request.env_ids.as_deref(),
-        };
-        let out = self.runs.get_mut(name)?.observe_rollout(&rollout)?;
-        self.observed(name)?;
-        self.fill(name, reply, out)
-    }
-
-    /// The checks every batch passes before it is decoded: the run, its
-    /// size and work against this server's limits, its row length, and the
-    /// env ids an observe would keep mid-episode. Returns the bytes it needs.
-    fn check_batch(&self, name: &str, count: usize, dim: usize, use_: Use) -> Result<u64, Refusal> {
-        if count > self.settings.max_batch {
-            return Err(Refusal::BatchTooLarge {
-                rows: count,
-                limit: self.settings.max_batch,
-            });
-        }
-        let work = (count as u64).saturating_mul((dim as u64).saturating_mul(dim as u64));
-        let max_work = self.settings.max_work;
-        if work > max_work {
-            return Err(Refusal::TooMuchWork {
-                rows: count,
-                dim,
-                work,
-                limit: max_work,
-            });
-        }
-        let engine = self.runs.get(name)?;
-        let config = engine.config();
-        if dim != config.dim {
-            return Err(crate::Error::WrongDim {
-                expected: config.dim,
-                got: dim,
-            }
-            .into());
-        }
-        let (live, now) = match use_ {
-            Use::Observe(Some(ids)) => (engine.matrices_after(ids), engine.stats().matrices),
-            _ => (0, 0),
-        };
-        if live > self.settings.max_envs {
-            return Err(Refusal::TooManyEnvs {
-                live,
-                limit: self.settings.max_envs,
-            });
-        }
-        // The rows as f64 and a gathered copy, three per-row results with
-        // their reply copies; for an update, new episode matrices and a
-        // re-anchoring's factor.
-        let (rows_bytes, results) = (8 * (count * dim) as u64, 8 * count as u64);
-        let mut need = 2 * rows_bytes + 9 * results;
-        if let Use::Observe(_) = use_ {
-            need += Engine::bytes_with(config, live.saturating_sub(now))
-                - Engine::bytes_with(config, 0)
-                + 8 * (dim * dim) as u64;
-        }
-        Ok(need)
-    }
-
-    /// Book-keeping after run `name` observed a batch: one more batch, and
-    /// a snapshot when `--snapshot-rows` says one is due.
-    fn observed(&mut self, name: &str) -> Result<(), Refusal> {
-        self.runs.count_batch(name)?;
-        let total = self.runs.get(name)?.stats().rows;
-        let since = total - self.runs.book(name)?.rows_at_snapshot;
-        let due = self
-            .settings
-            .snapshot_every
-            .rows
-            .is_some_and(|every| since >= every);
-        if due && self.settings.data_dir.is_some() {
-            // A failed snapshot is logged; the batch itself was applied.
-            let _ = self.save(name);
-        }
-        Ok(())
-    }
-
-    /// A reply's per-row arrays and the run's row count.
-    fn fill(&mut self, name: &str, reply: &mut Reply, out: Bonuses) -> Result<(), Refusal> {
-        reply.variance = Some(ByteBuf::from(f64_bytes(&out.variance)));
-        reply.bonus = Some(ByteBuf::from(f64_bytes(&out.bonus)));
-        reply.reward = Some(ByteBuf::from(f64_bytes(&out.reward)));
-        reply.rows = Some(self.runs.get(name)?.stats().rows);
-        Ok(())
-    }
-
-    fn snapshot(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
-        if self.settings.data_dir.is_none() {
-            return Err(Refusal::NoDataDir);
-        }
-        // Without a run, only the runs changed since their last snapshot.
-        let names: Vec<String> = match &request.run {
-            Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
-            None => self.runs.changed(),
-        };
-        // One run failing (a full disk) does not stop the others.
-        let failed: Vec<String> = names
-            .iter()
-            .filter_map(|name| {
-                let e = self.save(name).err()?;
-                Some(format!("{}: {e}", quoted(name)))
-            })
-            .collect();
-        if !failed.is_empty() {
-            return Err(Refusal::SnapshotFailed {
-                failed: failed.len(),
-                total: names.len(),
-                details: failed.join("; "),
-            });
-        }
-        reply.saved = Some(names.len() as u64);
-        Ok(())
-    }
-
-    fn import_state(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
-        let name = run_name(request)?;
-        let state = field(&request.state, "state")?;
-        // The decoded engine and the copies its checks make.
-        self.reserve(STATE_COPIES * state.len() as u64, "importing this state")?;
-        let engine = Engine::import(state.as_slice())?;
-        self.check_imported(&engine, self.runs.get(name).map_or(0, Engine::bytes))?;
-        reply.config = Some(WireConfig::from_config(engine.config()));
-        reply.rows = Some(engine.stats().rows);
-        self.runs.insert(name, engine, Book::unsaved())?;
-        info!(run = %name, rows = reply.rows, "state imported");
-        Ok(())
-    }
-
-    /// Whether an imported or restored run fits this server's limits: its
-    /// dim, its env ids mid-episode, and the memory it adds beyond the
-    /// `replaced` bytes of the run it takes the place of.
-    fn check_imported(&self, engine: &Engine, replaced: u64) -> Result<(), Refusal> {
-        let limit = self.settings.limits.max_dim;
-        let (dim, matrices) = (engine.config().dim, engine.stats().matrices);
-        if dim > limit {
-            return Err(RunError::DimTooLarge { dim, limit }.into());
-        }
-        if engine.config().scope == Scope::Episode && matrices > self.settings.max_envs {
-            return Err(Refusal::TooManyImportedEnvs {
-                live: matrices,
-                limit: self.settings.max_envs,
-            });
-        }
-        let grows = engine.bytes().saturating_sub(replaced);
-        self.reserve(grows, "the imported run")
-    }
-
-    fn close(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
-        let name = run_name(request)?;
-        let engine = self.runs.close(name)?;
-        reply.rows = Some(engine.stats().rows);
-        if let Some(dir) = &self.settings.data_dir {
-            match std::fs::remove_file(snapshot::path_of(dir, name)) {
-                Ok(()) => {}
-                Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-                Err(e) => {
-                    warn!(run = %name, error = %e, "closed run's snapshot not removed")
-                }
-            }
-        }
-        info!(run = %name, "run closed");
-        Ok(())
-    }
-
     /// Bytes held now: every run's state and the replay cache.
     pub fn memory_used(&self) -> u64 {
         let runs: u64 = self
@@ -670,16 +361,6 @@ fn check_header(header: Result<Header, String>) -> Result<(String, u64), Refusal
         .seq
         .ok_or_else(|| Refusal::BadRequest("missing field `seq`".into()))?;
     Ok((client, seq))
-}
-
-fn run_name(request: &Request) -> Result<&str, Refusal> {
-    field(&request.run, "run").map(String::as_str)
-}
-
-fn field<'a, T>(value: &'a Option<T>, name: &str) -> Result<&'a T, Refusal> {
-    value
-        .as_ref()
-        .ok_or_else(|| Refusal::BadRequest(format!("missing field `{name}`")))
 }
 
 #[cfg(test)]

@@ -434,7 +434,7 @@ pub struct Reply {
     pub rows: Option<u64>,
     /// `stats`: the run's figures.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub stats: Option<WireStats>,
+    pub stats: Option<Stats>,
     /// `snapshot`: how many snapshot files were written.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub saved: Option<u64>,
@@ -491,39 +491,6 @@ pub struct ErrorBody {
     pub code: String,
     /// What was wrong, for people.
     pub message: String,
-}
-
-/// A run's figures on the wire (see [`Stats`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct WireStats {
-    /// Rows observed.
-    pub rows: u64,
-    /// Live covariance matrices.
-    pub matrices: u64,
-    /// Running σ of raw bonuses.
-    pub bonus_std: f64,
-    /// Mean raw bonus of the last batch.
-    pub last_mean_bonus: f64,
-    /// Largest raw bonus of the last batch.
-    pub last_max_bonus: f64,
-    /// Mean reward delta of the last batch.
-    pub last_mean_reward: f64,
-    /// The most bytes the run's state holds.
-    pub bytes: u64,
-}
-
-impl From<Stats> for WireStats {
-    fn from(s: Stats) -> Self {
-        WireStats {
-            rows: s.rows,
-            matrices: s.matrices as u64,
-            bonus_std: s.bonus_std,
-            last_mean_bonus: s.last_mean_bonus,
-            last_max_bonus: s.last_max_bonus,
-            last_mean_reward: s.last_mean_reward,
-            bytes: s.bytes,
-        }
-    }
 }
 
 /// One run in a `list_runs` reply.

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -16,11 +16,13 @@ BINARY = Path(os.environ.get("LITEE_SERVER", ROOT / "target" / "release" / "lite
 
 
 class Server:
-    """One litee-server process; its log is collected in `log`.
+    """One litee-server process, logging JSON lines, which are collected in `events`.
 
     `command` defaults to the built binary; `python -m litee serve` works too.
     The endpoints it really listens on (a `*` port resolved) are in
-    `endpoints`, in the order given.
+    `endpoints`, in the order given. `log` holds each event as the text
+    "LEVEL message key=value ..." (lines that are not JSON, such as a
+    command-line error, verbatim).
     """
 
     def __init__(self, *args: str, command: list[str] | None = None) -> None:
@@ -28,8 +30,11 @@ class Server:
             if not BINARY.exists():
                 raise FileNotFoundError(f"{BINARY} is missing: run scripts/setup.sh (it builds litee-server)")
             command = [str(BINARY)]
+        if "--log-format" not in args:
+            args = (*args, "--log-format", "json")
         self.args = list(args)
         self.command = command
+        self.events: list[dict] = []
         self.log: list[str] = []
         self.endpoints: list[str] = []
         self.process = subprocess.Popen([*command, *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
@@ -42,11 +47,18 @@ class Server:
 
     def _read(self, ready: threading.Event) -> None:
         for line in self.process.stderr:
-            self.log.append(line.rstrip("\n"))
-            found = re.search(r"listening endpoint=(\S+)", line)
-            if found:
-                self.endpoints.append(found.group(1))
-            if " ready " in line or line.rstrip().endswith(" ready"):
+            try:
+                event = json.loads(line)
+                fields = dict(event["fields"])
+            except (ValueError, KeyError, TypeError):
+                self.log.append(line.rstrip("\n"))
+                continue
+            self.events.append(event)
+            message = fields.pop("message", "")
+            self.log.append(" ".join([event.get("level", ""), message, *(f"{k}={v}" for k, v in fields.items())]))
+            if message == "listening":
+                self.endpoints.append(fields["endpoint"])
+            if message == "ready":
                 ready.set()
         ready.set()
 
