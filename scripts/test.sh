@@ -14,3 +14,9 @@ echo "== cargo clippy (python)"; cargo clippy --features python -- -D warnings
 echo "== ruff";                 ruff check python_client tests examples bench fuzz && ruff format --check python_client tests examples bench fuzz
 echo "== cargo test";           cargo test
 echo "== pytest";               python -m pytest tests/python -q
+# Every test with a server again, with signed requests: the servers the tests
+# start and their clients all take the key from LITEE_AUTH_KEY.
+echo "== pytest (signed requests)"
+LITEE_AUTH_KEY="$(python -c 'import secrets; print(secrets.token_hex(24))')" python -m pytest -q \
+  tests/python/test_sidecar.py tests/python/test_hostile_clients.py tests/python/test_rollout.py \
+  tests/python/test_presets.py "tests/python/test_examples.py::test_examples_run_against_a_litee_server"

@@ -344,6 +344,19 @@ fn config<'py>(
     config_dict(py, &config_from(dim, settings)?)
 }
 
+/// The auth frame of `request` signed with `key` at `time_ms` (milliseconds
+/// since the Unix epoch), as a signed request carries it after itself.
+#[pyfunction]
+fn sign_request<'py>(
+    py: Python<'py>,
+    key: &[u8],
+    request: &[u8],
+    time_ms: u64,
+) -> Bound<'py, PyBytes> {
+    let time = std::time::UNIX_EPOCH + std::time::Duration::from_millis(time_ms);
+    PyBytes::new(py, &crate::service::auth::sign(key, request, time))
+}
+
 /// Runs `litee-server` with these command-line arguments (without the
 /// program name) until SIGTERM or SIGINT; returns its exit code.
 #[pyfunction]
@@ -360,6 +373,8 @@ fn _engine(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyEngine>()?;
     m.add_function(wrap_pyfunction!(serve, m)?)?;
     m.add_function(wrap_pyfunction!(config, m)?)?;
+    m.add_function(wrap_pyfunction!(sign_request, m)?)?;
+    m.add("AUTH_KEY_VARIABLE", crate::server::cli::AUTH_KEY_VARIABLE)?;
     m.add("CONFIG_FIELDS", FIELDS.map(|(field, _)| field))?;
     m.add("VERSION", env!("CARGO_PKG_VERSION"))?;
     m.add("LiteeError", m.py().get_type::<LiteeError>())?;

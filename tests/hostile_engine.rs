@@ -225,6 +225,12 @@ fn crafted_pending_rows_or_huge_entries_are_refused() {
     *field(matrix(&mut value), "pending") = Value::Binary(vec![0; 12]);
     let err = Engine::import(&framed(&value)).unwrap_err();
     assert!(err.to_string().contains("not whole f64"), "{err}");
+    // More pending rows than any build keeps: rebuilding them would
+    // re-factor the anchor again and again.
+    let mut value = state_value(&engine);
+    *field(matrix(&mut value), "pending") = Value::Binary(vec![0; 8 * dim * 257]);
+    let err = Engine::import(&framed(&value)).unwrap_err();
+    assert!(err.to_string().contains("257 pending rows"), "{err}");
     // An anchor entry past the trace limit.
     let mut value = state_value(&engine);
     set_f64(field(matrix(&mut value), "anchor"), 1, 1e300);

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use litee::service::protocol::{
     decode, encode, Embeddings, Reply, Request, WireConfig, WireFlags, PROTOCOL_VERSION,
 };
-use litee::service::{Service, Settings};
+use litee::service::{auth, Service, Settings};
 use litee::{Config, Engine};
 use serde_bytes::ByteBuf;
 use serde_json::{json, Value};
@@ -69,7 +69,13 @@ struct Vector {
     kind: &'static str,
     description: String,
     bytes: Vec<u8>,
+    /// A signed request's auth frame, and the key that signed it.
+    auth: Option<(Vec<u8>, &'static [u8])>,
 }
+
+/// The key and clock of the signed conversation.
+const VECTOR_KEY: &[u8] = b"litee-protocol-vector-key-32byte";
+const VECTOR_TIME_MS: u64 = 1_800_000_000_000;
 
 fn request(client: &str, seq: u64, op: &str) -> Request {
     Request {
@@ -295,26 +301,99 @@ fn play() -> Vec<Vector> {
             kind: "request",
             description: description.to_string(),
             bytes,
+            auth: None,
         });
         vectors.push(Vector {
             name: format!("{name}.reply"),
             kind: "reply",
             description: format!("the reply to {name}.request"),
             bytes: reply,
+            auth: None,
         });
     }
     std::fs::remove_dir_all(dir).expect("cleanup");
+    vectors.extend(play_signed());
+    vectors
+}
+
+/// A second server, started with a key: a signed request, one signed with
+/// another key, and an unsigned one, all at the same fixed clock.
+/// A signed conversation's step: name, description, request, signing key.
+type SignedStep = (&'static str, &'static str, Vec<u8>, Option<&'static [u8]>);
+
+fn play_signed() -> Vec<Vector> {
+    let mut service = Service::new(Settings {
+        auth_keys: vec![VECTOR_KEY.to_vec()],
+        ..Settings::default()
+    })
+    .expect("service");
+    let now = std::time::UNIX_EPOCH + std::time::Duration::from_millis(VECTOR_TIME_MS);
+    let ping = |seq| {
+        encode(&Request {
+            run: None,
+            ..request("s1", seq, "ping")
+        })
+        .unwrap()
+    };
+    let other_key: &'static [u8] = b"not the server's key, 32 bytes..";
+    let steps: [SignedStep; 3] = [
+        (
+            "signed-ping",
+            "a ping signed with the server's key: its auth frame follows it",
+            ping(1),
+            Some(VECTOR_KEY),
+        ),
+        (
+            "signed-with-another-key",
+            "signed with a key the server does not have: refused",
+            ping(2),
+            Some(other_key),
+        ),
+        (
+            "unsigned",
+            "no auth frame, to a server that needs one: refused",
+            ping(3),
+            None,
+        ),
+    ];
+    let mut vectors = Vec::new();
+    for (name, description, bytes, key) in steps {
+        let auth = key.map(|key| (auth::sign(key, &bytes, now), key));
+        let reply = service.handle_at(&bytes, auth.as_ref().map(|(f, _)| f.as_slice()), now);
+        vectors.push(Vector {
+            name: format!("{name}.request"),
+            kind: "request",
+            description: description.to_string(),
+            bytes,
+            auth,
+        });
+        vectors.push(Vector {
+            name: format!("{name}.reply"),
+            kind: "reply",
+            description: format!("the reply to {name}.request"),
+            bytes: reply,
+            auth: None,
+        });
+    }
     vectors
 }
 
 fn file_of(vector: &Vector) -> Value {
-    json!({
+    let mut file = json!({
         "name": vector.name,
         "kind": vector.kind,
         "description": vector.description,
         "message": meaning(&vector.bytes),
         "msgpack": hex(&vector.bytes),
-    })
+    });
+    if let Some((frame, key)) = &vector.auth {
+        file["auth"] = json!({
+            "frame": hex(frame),
+            "key": String::from_utf8_lossy(key),
+            "time_ms": VECTOR_TIME_MS,
+        });
+    }
+    file
 }
 
 #[test]
@@ -350,6 +429,12 @@ fn vectors_match_the_encoders_decoders_and_service() {
             stored["message"],
             meaning(&bytes),
             "{}: meaning and bytes disagree",
+            vector.name
+        );
+        assert_eq!(
+            stored["auth"],
+            file_of(vector)["auth"],
+            "{}: auth frame",
             vector.name
         );
         // Typed round trip: decoding and re-encoding gives the same bytes.

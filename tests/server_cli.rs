@@ -3,6 +3,7 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
+use litee::service::auth;
 use litee::service::protocol::{decode, encode, Reply, Request};
 
 const BINARY: &str = env!("CARGO_BIN_EXE_litee-server");
@@ -78,5 +79,107 @@ fn answers_a_ping_over_tcp_and_stops_on_sigterm() {
         .status()
         .unwrap();
     assert!(status.success());
+    assert!(child.wait().unwrap().success());
+}
+
+fn ping(seq: u64) -> Vec<u8> {
+    encode(&Request {
+        v: 1,
+        client: "signed".into(),
+        seq,
+        op: "ping".into(),
+        run: None,
+        config: None,
+        embeddings: None,
+        env_ids: None,
+        state: None,
+        observed: None,
+        episode_ends: None,
+    })
+    .unwrap()
+}
+
+#[test]
+fn protected_mode_refuses_a_public_address_without_a_key() {
+    for endpoint in ["tcp://0.0.0.0:*", "tcp://*:5555", "tcp://10.1.2.3:5555"] {
+        let out = Command::new(BINARY)
+            .args([
+                "--bind",
+                "ipc:///tmp/litee-protected.sock",
+                "--bind",
+                endpoint,
+            ])
+            .env_remove("LITEE_AUTH_KEY")
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(1), "{endpoint}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            stderr.contains(&format!(
+                "refusing to listen on {endpoint} without an auth key"
+            )) && stderr.contains("--auth-key-file"),
+            "{stderr}"
+        );
+    }
+    let short = Command::new(BINARY)
+        .args(["--bind", "tcp://0.0.0.0:*"])
+        .env("LITEE_AUTH_KEY", "too-short")
+        .output()
+        .unwrap();
+    assert_eq!(short.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&short.stderr).contains("use at least 16"));
+}
+
+#[test]
+fn with_a_key_only_signed_requests_are_answered() {
+    let key = "a-test-key-of-thirty-two-bytes!!";
+    let mut child = Command::new(BINARY)
+        .args(["--bind", "tcp://0.0.0.0:*"])
+        .env("LITEE_AUTH_KEY", format!("{key},the-next-key-for-rotation"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let endpoint = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find_map(|line| line.split("endpoint=").nth(1).map(|e| e.trim().to_string()))
+        .unwrap();
+    let port = endpoint.rsplit(':').next().unwrap().to_string();
+    let context = zmq::Context::new();
+    let socket = context.socket(zmq::DEALER).unwrap();
+    socket.set_rcvtimeo(5000).unwrap();
+    socket.connect(&format!("tcp://127.0.0.1:{port}")).unwrap();
+    let now = std::time::SystemTime::now();
+    let send = |body: Vec<u8>, auth: Option<Vec<u8>>| -> Reply {
+        match auth {
+            Some(frame) => socket.send_multipart([body, frame], 0).unwrap(),
+            None => socket.send(body, 0).unwrap(),
+        }
+        decode(&socket.recv_bytes(0).unwrap()).unwrap()
+    };
+    let unsigned = send(ping(1), None);
+    assert_eq!(unsigned.error.unwrap().code, "unauthenticated");
+    let wrong = send(
+        ping(2),
+        Some(auth::sign(
+            b"somebody else's key, 32 bytes..",
+            &ping(2),
+            now,
+        )),
+    );
+    assert_eq!(wrong.error.unwrap().code, "unauthenticated");
+    let body = ping(3);
+    let signed = send(body.clone(), Some(auth::sign(key.as_bytes(), &body, now)));
+    assert!(signed.ok, "{signed:?}");
+    let next = send(
+        ping(4),
+        Some(auth::sign(b"the-next-key-for-rotation", &ping(4), now)),
+    );
+    assert!(next.ok, "{next:?}");
+    Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(child.wait().unwrap().success());
 }

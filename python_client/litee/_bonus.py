@@ -41,6 +41,9 @@ class Bonus:
         timeout: with a server, seconds to wait for each reply before retrying.
         retries: with a server, how often a request is retried before
             `litee.ServerUnavailable` is raised. A retry is never applied twice.
+        auth_key: with a server started with a key, the key requests are
+            signed with (default: the first key in LITEE_AUTH_KEY). It is not
+            pickled: a worker that unpickles this Bonus reads LITEE_AUTH_KEY.
         **config: the run's settings, by keyword (the engine checks them and
             fills in those left out; the defaults are shown):
 
@@ -70,6 +73,7 @@ class Bonus:
         run: str | None = None,
         timeout: float = 5.0,
         retries: int = 2,
+        auth_key: str | bytes | None = None,
         **config: Any,
     ) -> None:
         if backend == EMBEDDED:
@@ -77,7 +81,7 @@ class Bonus:
                 raise refusal("invalid_backend", "run= names a run on a litee-server; the embedded backend has none")
             self._engine = _engine.Engine(dim, **config)
         else:
-            self._engine = _remote(backend, run, _engine.config(dim, **config), timeout, retries)
+            self._engine = _remote(backend, run, _engine.config(dim, **config), timeout, retries, auth_key)
 
     @classmethod
     def from_state(cls, state_dict: dict[str, Any]) -> Bonus:
@@ -87,10 +91,12 @@ class Bonus:
         return bonus
 
     @classmethod
-    def attach(cls, backend: str, run: str, *, timeout: float = 5.0, retries: int = 2) -> Bonus:
+    def attach(
+        cls, backend: str, run: str, *, timeout: float = 5.0, retries: int = 2, auth_key: str | bytes | None = None
+    ) -> Bonus:
         """Attaches to an existing run on a litee-server, whatever its config."""
         bonus = cls.__new__(cls)
-        bonus._engine = _remote(backend, run, None, timeout, retries)
+        bonus._engine = _remote(backend, run, None, timeout, retries, auth_key)
         return bonus
 
     @property
@@ -221,7 +227,14 @@ def _state_bytes(state_dict: Any) -> bytes:
         raise refusal("invalid_state", "invalid state: expected the dict returned by state_dict()") from error
 
 
-def _remote(address: str, run: str | None, config: dict[str, Any] | None, timeout: float, retries: int) -> Any:
+def _remote(
+    address: str,
+    run: str | None,
+    config: dict[str, Any] | None,
+    timeout: float,
+    retries: int,
+    auth_key: str | bytes | None = None,
+) -> Any:
     if not isinstance(address, str) or not address.startswith(("tcp://", "ipc://")):
         raise refusal(
             "invalid_backend",
@@ -229,4 +242,4 @@ def _remote(address: str, run: str | None, config: dict[str, Any] | None, timeou
         )
     from litee._client import RemoteEngine
 
-    return RemoteEngine(address, run, config, timeout=timeout, retries=retries)
+    return RemoteEngine(address, run, config, timeout=timeout, retries=retries, auth_key=auth_key)

@@ -58,6 +58,16 @@ def encode_request(client: str, seq: int, op: str, **fields: Any) -> bytes:
     return msgpack.packb(message, use_bin_type=True)
 
 
+def auth_key_from(auth_key: str | bytes | None) -> bytes | None:
+    """The key requests are signed with: `auth_key`, else the first key of LITEE_AUTH_KEY, else none."""
+    if auth_key is None:
+        variable = os.environ.get(_engine.AUTH_KEY_VARIABLE)
+        auth_key = variable.split(",")[0].strip() if variable else None
+    if isinstance(auth_key, str):
+        auth_key = auth_key.encode()
+    return auth_key
+
+
 def decode_arrays(reply: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The (variance, bonus, reward) arrays of an observe or query reply."""
     return tuple(np.frombuffer(reply[name], dtype="<f8").astype(np.float64) for name in ("variance", "bonus", "reward"))
@@ -73,12 +83,20 @@ class RemoteEngine:
             exists with the same config); None attaches to an existing run.
         timeout: seconds to wait for each reply before retrying.
         retries: how many times a request is sent again before giving up.
+        auth_key: the key to sign requests with, for a server started with
+            one; default: the first key in LITEE_AUTH_KEY, if set.
 
     Thread-safe: one request is in flight at a time.
     """
 
     def __init__(
-        self, address: str, run: str, config: dict[str, Any] | None, timeout: float = 5.0, retries: int = 2
+        self,
+        address: str,
+        run: str,
+        config: dict[str, Any] | None,
+        timeout: float = 5.0,
+        retries: int = 2,
+        auth_key: str | bytes | None = None,
     ) -> None:
         if not isinstance(run, str) or not run:
             raise refusal(
@@ -88,6 +106,7 @@ class RemoteEngine:
         self.run = run
         self.timeout = float(timeout)
         self.retries = int(retries)
+        self._auth_key = auth_key_from(auth_key)
         self._client = f"{os.getpid()}-{uuid.uuid4().hex}"
         self._seq = 0
         self._lock = threading.Lock()
@@ -121,7 +140,11 @@ class RemoteEngine:
             for _ in range(self.retries + 1):
                 if self._socket is None:
                     self._socket = self._connect()
-                self._socket.send(payload, copy=False)
+                if self._auth_key is None:
+                    self._socket.send(payload, copy=False)
+                else:  # signed afresh on each try: the signature's time is checked
+                    frame = _engine.sign_request(self._auth_key, payload, time.time_ns() // 1_000_000)
+                    self._socket.send_multipart([payload, frame], copy=False)
                 reply = self._await(self._seq)
                 if reply is not None:
                     break

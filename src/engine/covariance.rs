@@ -111,8 +111,15 @@ fn anchor_trace(exact: &DMatrix<f64>) -> f64 {
 /// Rows kept beside the anchor before it is factored again: about `d/2`,
 /// balancing the `O(k·d)` per-row correction against the `O(d³)` factoring.
 pub fn pending_capacity(dim: usize) -> usize {
-    dim.div_ceil(2).next_multiple_of(16).clamp(16, 256)
+    dim.div_ceil(2)
+        .next_multiple_of(16)
+        .clamp(16, MAX_PENDING_ROWS)
 }
+
+/// The most rows since its anchor a saved matrix may hold: what
+/// [`pending_capacity`] allows at most, now or after a retuning, so that
+/// rebuilding a saved matrix re-factors it at most once.
+pub const MAX_PENDING_ROWS: usize = 256;
 
 /// The most bytes one design matrix of length `dim` holds at any moment:
 /// the anchor, its factor and the new factor while re-anchoring (three
@@ -335,6 +342,12 @@ impl Covariance {
         }
         if !pending.len().is_multiple_of(dim) {
             return invalid("has malformed pending rows");
+        }
+        if pending.len() / dim > MAX_PENDING_ROWS {
+            return invalid(&format!(
+                "has {} pending rows, more than the {MAX_PENDING_ROWS} any build keeps",
+                pending.len() / dim
+            ));
         }
         if !anchor.iter().chain(&pending).all(|v| v.is_finite()) {
             return invalid("has non-finite entries");

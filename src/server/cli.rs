@@ -9,7 +9,7 @@ use clap::{Parser, ValueEnum};
 use crate::config::MAX_DIM;
 use crate::runs::Limits;
 use crate::service::replay::ReplayLimits;
-use crate::service::{Settings, SnapshotEvery};
+use crate::service::{auth, Settings, SnapshotEvery};
 
 /// Serve Litee exploration bonuses over ZeroMQ: named runs, each with its
 /// own covariance state, answering batches of critic embeddings.
@@ -84,7 +84,18 @@ pub struct Args {
     /// Log lines as text or as JSON objects.
     #[arg(long, value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
+
+    /// A file holding a key (at least 16 bytes; surrounding whitespace is
+    /// dropped) that requests must be signed with. Give two, here or in the
+    /// LITEE_AUTH_KEY environment variable (comma-separated), to rotate
+    /// keys. Without a key, the server listens on loopback and ipc only.
+    #[arg(long, value_name = "FILE")]
+    pub auth_key_file: Vec<PathBuf>,
 }
+
+/// The environment variable that holds auth keys (comma-separated), for the
+/// server and the Python client alike.
+pub const AUTH_KEY_VARIABLE: &str = "LITEE_AUTH_KEY";
 
 impl Args {
     /// The service settings these arguments ask for.
@@ -116,8 +127,74 @@ impl Args {
             },
             data_dir: self.data_dir.clone(),
             snapshot_every: every,
+            auth_keys: Vec::new(),
         }
     }
+
+    /// The auth keys of `--auth-key-file` and `LITEE_AUTH_KEY` (read from
+    /// `variable`), each checked.
+    pub fn auth_keys(&self, variable: Option<String>) -> Result<Vec<Vec<u8>>, String> {
+        let mut keys = Vec::new();
+        for path in &self.auth_key_file {
+            let text = std::fs::read(path)
+                .map_err(|e| format!("--auth-key-file {}: {e}", path.display()))?;
+            keys.push((
+                text.trim_ascii().to_vec(),
+                format!("--auth-key-file {}", path.display()),
+            ));
+        }
+        for key in variable.iter().flat_map(|v| v.split(',')) {
+            keys.push((
+                key.trim().as_bytes().to_vec(),
+                AUTH_KEY_VARIABLE.to_string(),
+            ));
+        }
+        if keys.len() > auth::MAX_KEYS {
+            return Err(format!(
+                "{} auth keys given; at most {} are accepted at once (the current one and the next)",
+                keys.len(),
+                auth::MAX_KEYS
+            ));
+        }
+        keys.into_iter()
+            .map(|(key, from)| {
+                if key.len() < auth::MIN_KEY_LEN {
+                    Err(format!(
+                        "the auth key from {from} is {} bytes; use at least {} (for example `openssl rand -hex 32`)",
+                        key.len(),
+                        auth::MIN_KEY_LEN
+                    ))
+                } else {
+                    Ok(key)
+                }
+            })
+            .collect()
+    }
+}
+
+/// Protected mode: a tcp endpoint that is not loopback (127.0.0.0/8,
+/// `localhost`, `[::1]`) is refused unless requests must be signed.
+pub fn check_protected(binds: &[String], signed: bool) -> Result<(), String> {
+    if signed {
+        return Ok(());
+    }
+    for endpoint in binds {
+        let Some(address) = endpoint.strip_prefix("tcp://") else {
+            continue;
+        };
+        let host = address.rsplit_once(':').map_or(address, |(host, _)| host);
+        let loopback = host == "localhost"
+            || host == "[::1]"
+            || host
+                .parse::<std::net::Ipv4Addr>()
+                .is_ok_and(|ip| ip.is_loopback());
+        if !loopback {
+            return Err(format!(
+                "refusing to listen on {endpoint} without an auth key: anyone who can reach it could read and change every run. Give a key with --auth-key-file FILE or {AUTH_KEY_VARIABLE}, or bind a loopback address such as tcp://127.0.0.1:5555"
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// One `--snapshot-every` value.

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use clap::Parser;
 use tracing::{debug, error, info};
 
-use crate::service::Service;
+use crate::service::{auth, Service};
 use cli::{Args, LogFormat, LogLevel};
 
 /// The longest the loop waits for a request before looking at the stop flag
@@ -73,7 +73,9 @@ fn serve(args: &Args) -> Result<(), String> {
             .map_err(|e| format!("cannot handle signal {signal}: {e}"))?;
     }
     let open_files = raise_open_file_limit();
-    let settings = args.settings();
+    let mut settings = args.settings();
+    settings.auth_keys = args.auth_keys(std::env::var(cli::AUTH_KEY_VARIABLE).ok())?;
+    cli::check_protected(&args.bind, !settings.auth_keys.is_empty())?;
     let mut service = Service::new(settings.clone()).map_err(|e| {
         let dir = settings
             .data_dir
@@ -108,6 +110,7 @@ fn serve(args: &Args) -> Result<(), String> {
         runs = service.runs().len(),
         max_memory = settings.max_memory,
         open_files,
+        signed_requests = !settings.auth_keys.is_empty(),
         "ready"
     );
 
@@ -209,10 +212,15 @@ const MAX_ENVELOPE_FRAMES: usize = 4;
 /// Most bytes of envelope frames that are sent back with a reply.
 const MAX_ENVELOPE_BYTES: usize = 1024;
 
-/// Answers one message: its last frame is the request, the frames before
-/// it (the peer's identity, and REQ's empty delimiter) are sent back first.
-/// A longer envelope is not echoed: only the identity gets the refusal.
+/// Answers one message: its last frame is the request, or the auth frame
+/// after it; the frames before the request (the peer's identity, and REQ's
+/// empty delimiter) are sent back first. A longer envelope is not echoed:
+/// only the identity gets the refusal.
 fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<zmq::Message>) {
+    let auth = match frames.last() {
+        Some(last) if frames.len() > 2 && auth::is_auth_frame(last) => frames.pop(),
+        _ => None,
+    };
     let Some(body) = frames.pop() else { return };
     if frames.is_empty() {
         return;
@@ -222,7 +230,7 @@ fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<zmq::Mess
         frames.truncate(1);
         service.refuse_envelope(&body)
     } else {
-        service.handle(&body)
+        service.handle_signed(&body, auth.as_deref())
     };
     let sent = frames
         .into_iter()

@@ -18,6 +18,9 @@ pub enum Refusal {
     /// An op that does not exist.
     #[error("unknown op {}; known: {}", quoted(.0), super::protocol::Op::names().join(", "))]
     UnknownOp(String),
+    /// A request that failed authentication.
+    #[error("not authenticated: {0}")]
+    Unauthenticated(String),
     /// A request over `--max-message-bytes`.
     #[error("request of {size} bytes is over this server's limit of {limit}")]
     MessageTooLarge {
@@ -126,6 +129,7 @@ impl Refusal {
             Refusal::BadRequest(_) => "bad_request",
             Refusal::UnsupportedVersion(_) => "unsupported_version",
             Refusal::UnknownOp(_) => "unknown_op",
+            Refusal::Unauthenticated(_) => "unauthenticated",
             Refusal::MessageTooLarge { .. } => "message_too_large",
             Refusal::StaleSeq { .. } => "stale_seq",
             Refusal::ReplayCacheFull { .. } => "replay_cache_full",

@@ -2,6 +2,7 @@
 //! snapshots, answering encoded requests with encoded replies. It knows
 //! nothing of sockets; the ZeroMQ transport (`server`) feeds it bytes.
 
+pub mod auth;
 mod error;
 mod handlers;
 pub mod protocol;
@@ -11,7 +12,7 @@ pub use error::Refusal;
 
 use std::io;
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 use tracing::{debug, error, info, warn};
 
@@ -90,6 +91,10 @@ pub struct Settings {
     pub data_dir: Option<PathBuf>,
     /// Periodic snapshots.
     pub snapshot_every: SnapshotEvery,
+    /// Keys a request may be signed with (at most [`auth::MAX_KEYS`]);
+    /// empty: requests need no signature. A signature's time must be within
+    /// `replay.keep_for` of the server's clock.
+    pub auth_keys: Vec<Vec<u8>>,
 }
 
 impl Default for Settings {
@@ -108,6 +113,7 @@ impl Default for Settings {
             max_memory: u64::MAX,
             data_dir: None,
             snapshot_every: SnapshotEvery::default(),
+            auth_keys: Vec::new(),
         }
     }
 }
@@ -119,6 +125,34 @@ pub struct Service {
     runs: Runs,
     replies: ReplayCache,
     last_periodic: Instant,
+    failures: AuthFailures,
+}
+
+/// Requests that failed authentication, logged at most every
+/// [`AuthFailures::EVERY`] so a flood of them cannot flood the log.
+#[derive(Debug)]
+struct AuthFailures {
+    total: u64,
+    unlogged: u64,
+    last_logged: Option<Instant>,
+}
+
+impl AuthFailures {
+    const EVERY: Duration = Duration::from_secs(10);
+
+    fn count(&mut self, failure: &auth::Failure) {
+        self.total += 1;
+        self.unlogged += 1;
+        let now = Instant::now();
+        if self
+            .last_logged
+            .is_none_or(|at| now.duration_since(at) >= Self::EVERY)
+        {
+            warn!(failed = self.unlogged, total = self.total, last = %failure, "requests refused: not authenticated");
+            self.unlogged = 0;
+            self.last_logged = Some(now);
+        }
+    }
 }
 
 impl Service {
@@ -130,6 +164,11 @@ impl Service {
             runs: Runs::new(settings.limits),
             replies: ReplayCache::new(settings.replay),
             last_periodic: Instant::now(),
+            failures: AuthFailures {
+                total: 0,
+                unlogged: 0,
+                last_logged: None,
+            },
             settings,
         };
         if let Some(dir) = service.settings.data_dir.clone() {
@@ -171,6 +210,29 @@ impl Service {
     /// Answers one encoded request with one encoded reply. Never panics on
     /// anything a client sends; a refused request changes nothing.
     pub fn handle(&mut self, body: &[u8]) -> Vec<u8> {
+        self.handle_signed(body, None)
+    }
+
+    /// [`Service::handle`] for a request that came with an auth frame (or
+    /// none): with keys configured, it is answered only if the frame
+    /// authenticates it.
+    pub fn handle_signed(&mut self, body: &[u8], auth: Option<&[u8]>) -> Vec<u8> {
+        self.handle_at(body, auth, SystemTime::now())
+    }
+
+    /// [`Service::handle_signed`] with the clock read as `now` (the tests'
+    /// fixed time).
+    pub fn handle_at(&mut self, body: &[u8], auth: Option<&[u8]>, now: SystemTime) -> Vec<u8> {
+        if !self.settings.auth_keys.is_empty() {
+            let window = self.settings.replay.keep_for;
+            if let Err(failure) = auth::verify(&self.settings.auth_keys, body, auth, now, window) {
+                self.failures.count(&failure);
+                // The seq, read leniently, only lets the client match the refusal.
+                let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
+                let refusal = Refusal::Unauthenticated(failure.to_string());
+                return encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()));
+            }
+        }
         let header: Result<Header, String> = decode(body);
         let seq = header.as_ref().ok().and_then(|h| h.seq);
         let refuse = |r: Refusal| encode_reply(&Reply::error(seq, r.code(), r.to_string()));

@@ -11,6 +11,11 @@ import threading
 import time
 from pathlib import Path
 
+import zmq
+
+from litee import _engine
+from litee._client import auth_key_from
+
 ROOT = Path(__file__).resolve().parents[2]
 BINARY = Path(os.environ.get("LITEE_SERVER", ROOT / "target" / "release" / "litee-server"))
 
@@ -37,12 +42,16 @@ class Server:
         self.events: list[dict] = []
         self.log: list[str] = []
         self.endpoints: list[str] = []
+        self._started = False
         self.process = subprocess.Popen([*command, *args], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
         ready = threading.Event()
         self._reader = threading.Thread(target=self._read, args=(ready,), daemon=True)
         self._reader.start()
-        if not ready.wait(30) or self.process.poll() is not None:
+        # The reader sets `ready` on the ready line, or when the log ends
+        # because the server stopped before it was ready.
+        if not ready.wait(30) or not self._started:
             self.process.kill()
+            self.process.wait(10)
             raise RuntimeError("litee-server did not start:\n" + "\n".join(self.log))
 
     def _read(self, ready: threading.Event) -> None:
@@ -59,6 +68,7 @@ class Server:
             if message == "listening":
                 self.endpoints.append(fields["endpoint"])
             if message == "ready":
+                self._started = True
                 ready.set()
         ready.set()
 
@@ -90,6 +100,15 @@ class Server:
         if self.process.poll() is None:
             self.process.kill()
             self.process.wait(10)
+
+
+def send_request(socket: zmq.Socket, request: bytes, envelope: tuple[bytes, ...] = ()) -> None:
+    """Sends one raw request, signed as the client signs it when LITEE_AUTH_KEY is set."""
+    key = auth_key_from(None)
+    frames = [*envelope, request]
+    if key is not None:
+        frames.append(_engine.sign_request(key, request, time.time_ns() // 1_000_000))
+    socket.send_multipart(frames)
 
 
 def python_serve() -> list[str]:

@@ -21,7 +21,7 @@ import zmq
 import litee
 from litee._client import encode_embeddings, encode_request
 
-from sidecar import BINARY, Server
+from sidecar import BINARY, Server, send_request
 
 ADDRESS_SPACE = 3_000_000_000
 SEQ = itertools.count(1)
@@ -35,7 +35,7 @@ def limited_server(tmp_path, *args):
 def raw(address, op, **fields):
     socket = zmq.Context.instance().socket(zmq.DEALER)
     socket.connect(address)
-    socket.send(encode_request("hostile", next(SEQ), op, **fields))
+    send_request(socket, encode_request("hostile", next(SEQ), op, **fields))
     assert socket.poll(30_000), "no reply: the server is down or stuck"
     reply = socket.recv()
     socket.close(0)
@@ -126,7 +126,7 @@ def test_fresh_client_ids_cannot_push_out_another_clients_retry(tmp_path):
         socket = zmq.Context.instance().socket(zmq.DEALER)
         socket.connect(server.address)
         mine = encode_request("mine", 1, "observe", run="mine", embeddings=encode_embeddings(np.ones((3, 4))))
-        socket.send(mine)
+        send_request(socket, mine)
         assert socket.poll(30_000)
         first = socket.recv()
         replies = []
@@ -136,7 +136,7 @@ def test_fresh_client_ids_cannot_push_out_another_clients_retry(tmp_path):
         applied = sum(reply["ok"] for reply in replies)
         refused = {reply["error"]["code"] for reply in replies if not reply["ok"]}
         assert applied < 32 and refused == {"replay_cache_full"}
-        socket.send(mine)
+        send_request(socket, mine)
         assert socket.poll(30_000)
         assert socket.recv() == first
         socket.close(0)
@@ -147,7 +147,7 @@ def test_fresh_client_ids_cannot_push_out_another_clients_retry(tmp_path):
 def raw_as(address, request):
     socket = zmq.Context.instance().socket(zmq.DEALER)
     socket.connect(address)
-    socket.send(request)
+    send_request(socket, request)
     assert socket.poll(30_000)
     reply = socket.recv()
     socket.close(0)
@@ -247,7 +247,7 @@ def test_a_long_envelope_is_not_echoed(tmp_path):
     with limited_server(tmp_path) as server:
         socket = zmq.Context.instance().socket(zmq.DEALER)
         socket.connect(server.address)
-        socket.send_multipart([b"x" * 1000] * 10 + [encode_request("env", 7, "ping")])
+        send_request(socket, encode_request("env", 7, "ping"), envelope=(b"x" * 1000,) * 10)
         assert socket.poll(30_000)
         frames = socket.recv_multipart()
         assert len(frames) == 1
@@ -269,7 +269,7 @@ def test_many_connections_under_a_low_soft_fd_limit_do_not_take_the_server_down(
         for i in range(150):
             socket = context.socket(zmq.DEALER)
             socket.connect(server.address)
-            socket.send(encode_request(f"c{i}", 1, "ping"))
+            send_request(socket, encode_request(f"c{i}", 1, "ping"))
             sockets.append(socket)
         deadline = time.monotonic() + 60
         for socket in sockets:

@@ -7,6 +7,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from litee import _engine
 from litee._client import (
     decode_arrays,
     encode_config,
@@ -58,6 +59,10 @@ def test_vector(path):
     assert as_json(message) == ordered(vector["message"])
     # Python's MessagePack writer gives the same bytes for the same meaning.
     assert msgpack.packb(message, use_bin_type=True) == raw
+    if vector.get("auth"):
+        # The client signs exactly as the vector's frame says.
+        auth = vector["auth"]
+        assert _engine.sign_request(auth["key"].encode(), raw, auth["time_ms"]) == bytes.fromhex(auth["frame"])
     if vector["kind"] == "request" and message["v"] == 1:
         fields = {k: v for k, v in message.items() if k not in ("v", "client", "seq", "op")}
         assert encode_request(message["client"], message["seq"], message["op"], **fields) == raw

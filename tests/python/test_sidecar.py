@@ -21,7 +21,7 @@ import litee
 from litee._client import encode_embeddings, encode_request
 from litee.wrappers import VectorLiteeBonus
 
-from sidecar import Server, python_serve
+from sidecar import Server, python_serve, send_request
 
 D = 8
 
@@ -125,7 +125,7 @@ def test_the_same_seq_twice_gets_the_same_reply_bytes(server):
     request = encode_request("raw-client", 1, "observe", run="raw", embeddings=encode_embeddings(np.ones((2, D))))
     replies = []
     for _ in range(2):
-        socket.send(request)
+        send_request(socket, request)
         assert socket.poll(5000)
         replies.append(socket.recv())
     assert replies[0] == replies[1]
@@ -136,7 +136,7 @@ def test_the_same_seq_twice_gets_the_same_reply_bytes(server):
 def test_req_sockets_work_too(server):
     socket = zmq.Context.instance().socket(zmq.REQ)
     socket.connect(server.address)
-    socket.send(encode_request("req-client", 1, "ping"))
+    send_request(socket, encode_request("req-client", 1, "ping"))
     assert socket.poll(5000)
     reply = msgpack.unpackb(socket.recv())
     assert reply["ok"] and reply["server"].startswith("litee-server ")
@@ -211,7 +211,7 @@ def test_every_kind_of_bad_input_is_answered_and_changes_nothing(tmp_path):
         socket.connect(server.address)
         for what, request, code in bad_requests():
             before = [victim.state_dict()["state"], episodic.state_dict()["state"]]
-            socket.send(request)
+            send_request(socket, request)
             assert socket.poll(5000), what
             reply = msgpack.unpackb(socket.recv())
             assert reply["ok"] is False, what
@@ -229,7 +229,7 @@ def test_every_kind_of_bad_input_is_answered_and_changes_nothing(tmp_path):
 def _raw(address, op, **fields):
     socket = zmq.Context.instance().socket(zmq.DEALER)
     socket.connect(address)
-    socket.send(encode_request("raw", 1, op, **fields))
+    send_request(socket, encode_request("raw", 1, op, **fields))
     assert socket.poll(5000)
     reply = socket.recv()
     socket.close(0)
@@ -313,6 +313,43 @@ def test_the_version_is_cargos():
     cargo = (Path(__file__).resolve().parents[2] / "Cargo.toml").read_text()
     assert f'version = "{litee.__version__}"' in cargo
     assert litee.__version__ == importlib.metadata.version("litee")
+
+
+KEY = "a-test-key-of-thirty-two-bytes!!"
+
+
+def test_protected_mode_refuses_a_public_address_without_a_key(monkeypatch):
+    monkeypatch.delenv("LITEE_AUTH_KEY", raising=False)
+    with pytest.raises(RuntimeError, match="refusing to listen on tcp://0.0.0.0:5599 without an auth key"):
+        Server("--bind", "tcp://0.0.0.0:5599")
+
+
+def test_a_server_with_a_key_answers_only_signed_requests(tmp_path, monkeypatch):
+    monkeypatch.delenv("LITEE_AUTH_KEY", raising=False)
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY + "\n")
+    with Server("--bind", "tcp://0.0.0.0:*", "--auth-key-file", str(key_file)) as server:
+        address = "tcp://127.0.0.1:" + server.address.rsplit(":", 1)[1]
+        signed = litee.Bonus(D, backend=address, run="signed", auth_key=KEY)
+        batch = rows(np.random.default_rng(3), 6)
+        assert same(signed.observe(batch), litee.Bonus(D).observe(batch))
+        for auth_key in (None, "a wrong key, also thirty-two byte"):
+            with pytest.raises(litee.LiteeError, match="not authenticated") as caught:
+                litee.Bonus(D, backend=address, run="signed", auth_key=auth_key, timeout=2)
+            assert caught.value.code == "unauthenticated"
+        monkeypatch.setenv("LITEE_AUTH_KEY", KEY)
+        assert litee.Bonus.attach(address, "signed").stats()["rows"] == 6
+        # A flood of unsigned requests is refused, changes nothing, and is
+        # logged at most every 10 s, with its count.
+        socket = zmq.Context.instance().socket(zmq.DEALER)
+        socket.connect(address)
+        for seq in range(1, 201):
+            socket.send(encode_request("flood", seq, "close", run="signed"))
+            assert socket.poll(5000)
+            assert msgpack.unpackb(socket.recv())["error"]["code"] == "unauthenticated"
+        socket.close(0)
+        assert signed.stats()["rows"] == 6
+        assert sum("not authenticated" in line for line in server.log) <= 2
 
 
 def test_a_huge_finite_row_is_refused_and_the_server_serves_everyone(tmp_path):

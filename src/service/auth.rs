@@ -1,0 +1,190 @@
+//! Signed requests: an HMAC-SHA256 over the request, checked before
+//! anything else is done with it (`protocol/PROTOCOL.md`, "Signed requests").
+//!
+//! A signed request travels with an auth frame after it:
+//! `LTAUTH1\0`, the signing time (little-endian `u64` milliseconds since the
+//! Unix epoch), then `HMAC-SHA256(key, magic ‖ time ‖ request)`. The request
+//! names its client and sequence number, so the MAC binds them. A captured
+//! request sent again is refused when its time is outside the window, and
+//! inside the window it meets the retry rule: its first reply, never a
+//! second application.
+
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use hmac::{Hmac, KeyInit, Mac};
+use sha2::Sha256;
+
+/// The bytes that open an auth frame.
+pub const MAGIC: &[u8; 8] = b"LTAUTH1\0";
+
+/// An auth frame's length: magic, time, MAC.
+pub const FRAME_LEN: usize = 8 + 8 + 32;
+
+/// The shortest key accepted, in bytes.
+pub const MIN_KEY_LEN: usize = 16;
+
+/// The most keys accepted at once (the current one and the next, while
+/// clients move over).
+pub const MAX_KEYS: usize = 2;
+
+type HmacSha256 = Hmac<Sha256>;
+
+/// Whether `frame` is an auth frame (and so not a request).
+pub fn is_auth_frame(frame: &[u8]) -> bool {
+    frame.len() == FRAME_LEN && frame.starts_with(MAGIC)
+}
+
+fn mac(key: &[u8], time: [u8; 8], request: &[u8]) -> HmacSha256 {
+    // HMAC takes a key of any length, so this cannot fail.
+    let mut mac = <HmacSha256 as KeyInit>::new_from_slice(key).expect("any key length");
+    mac.update(MAGIC);
+    mac.update(&time);
+    mac.update(request);
+    mac
+}
+
+/// The auth frame of `request` signed with `key` at `time`.
+pub fn sign(key: &[u8], request: &[u8], time: SystemTime) -> Vec<u8> {
+    let millis = time
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+        .to_le_bytes();
+    let tag = mac(key, millis, request).finalize().into_bytes();
+    [MAGIC.as_slice(), &millis, tag.as_slice()].concat()
+}
+
+/// Why a request was not authenticated.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Failure {
+    /// No auth frame came with it.
+    Unsigned,
+    /// Its time is too far from this server's clock.
+    OutOfWindow {
+        /// How far, either way.
+        skew: Duration,
+    },
+    /// No configured key gives its MAC.
+    BadMac,
+}
+
+impl std::fmt::Display for Failure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Failure::Unsigned => f.write_str(
+                "this server needs signed requests: give the client the key (auth_key= or LITEE_AUTH_KEY)",
+            ),
+            Failure::OutOfWindow { skew } => write!(
+                f,
+                "the request was signed {:.1} s away from this server's clock, outside the window; check both clocks",
+                skew.as_secs_f64()
+            ),
+            Failure::BadMac => f.write_str("the request's signature does not match any key of this server"),
+        }
+    }
+}
+
+/// Checks `request`'s auth frame against `keys` at `now`: its time within
+/// `window` of `now`, its MAC that of one of the keys (compared in constant
+/// time).
+pub fn verify(
+    keys: &[Vec<u8>],
+    request: &[u8],
+    frame: Option<&[u8]>,
+    now: SystemTime,
+    window: Duration,
+) -> Result<(), Failure> {
+    let frame = frame
+        .filter(|f| is_auth_frame(f))
+        .ok_or(Failure::Unsigned)?;
+    let time: [u8; 8] = frame[8..16].try_into().expect("8 bytes");
+    let signed = UNIX_EPOCH + Duration::from_millis(u64::from_le_bytes(time));
+    let skew = match now.duration_since(signed) {
+        Ok(late) => late,
+        Err(early) => early.duration(),
+    };
+    if skew > window {
+        return Err(Failure::OutOfWindow { skew });
+    }
+    let tag = &frame[16..];
+    // Every key is tried, so the time taken does not say which one matched.
+    let matched = keys.iter().fold(false, |found, key| {
+        mac(key, time, request).verify_slice(tag).is_ok() | found
+    });
+    if matched {
+        Ok(())
+    } else {
+        Err(Failure::BadMac)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const KEY: &[u8] = b"a key of at least sixteen bytes";
+
+    #[test]
+    fn a_signed_request_verifies_and_a_changed_one_does_not() {
+        let now = SystemTime::now();
+        let window = Duration::from_secs(60);
+        let frame = sign(KEY, b"request", now);
+        assert!(is_auth_frame(&frame));
+        assert_eq!(
+            verify(&[KEY.to_vec()], b"request", Some(&frame), now, window),
+            Ok(())
+        );
+        let other = b"another key, sixteen bytes or more".to_vec();
+        assert_eq!(
+            verify(
+                &[other.clone(), KEY.to_vec()],
+                b"request",
+                Some(&frame),
+                now,
+                window
+            ),
+            Ok(())
+        );
+        assert_eq!(
+            verify(&[other], b"request", Some(&frame), now, window),
+            Err(Failure::BadMac)
+        );
+        assert_eq!(
+            verify(&[KEY.to_vec()], b"requesT", Some(&frame), now, window),
+            Err(Failure::BadMac)
+        );
+        let mut tampered = frame.clone();
+        tampered[8] ^= 1; // a millisecond off, same MAC
+        assert_eq!(
+            verify(&[KEY.to_vec()], b"request", Some(&tampered), now, window),
+            Err(Failure::BadMac)
+        );
+        assert_eq!(
+            verify(&[KEY.to_vec()], b"request", None, now, window),
+            Err(Failure::Unsigned)
+        );
+        let late = now + Duration::from_secs(61);
+        assert!(matches!(
+            verify(&[KEY.to_vec()], b"request", Some(&frame), late, window),
+            Err(Failure::OutOfWindow { .. })
+        ));
+    }
+
+    #[test]
+    fn the_mac_is_hmac_sha256_of_magic_time_and_request() {
+        // RFC 4231 test case 2 checks the primitive: key "Jefe".
+        let mut mac = <HmacSha256 as KeyInit>::new_from_slice(b"Jefe").unwrap();
+        mac.update(b"what do ya want for nothing?");
+        let hex: String = mac
+            .finalize()
+            .into_bytes()
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(
+            hex,
+            "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843"
+        );
+        let frame = sign(KEY, b"x", UNIX_EPOCH + Duration::from_millis(5));
+        assert_eq!(&frame[..16], b"LTAUTH1\0\x05\0\0\0\0\0\0\0");
+    }
+}
