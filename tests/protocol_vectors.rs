@@ -73,6 +73,32 @@ struct Vector {
     auth: Option<(Vec<u8>, &'static [u8])>,
 }
 
+/// A request's vector (with its auth frame, if signed) and its reply's.
+fn exchange(
+    name: &str,
+    description: &str,
+    bytes: Vec<u8>,
+    auth: Option<(Vec<u8>, &'static [u8])>,
+    reply: Vec<u8>,
+) -> [Vector; 2] {
+    [
+        Vector {
+            name: format!("{name}.request"),
+            kind: "request",
+            description: description.to_string(),
+            bytes,
+            auth,
+        },
+        Vector {
+            name: format!("{name}.reply"),
+            kind: "reply",
+            description: format!("the reply to {name}.request"),
+            bytes: reply,
+            auth: None,
+        },
+    ]
+}
+
 /// The key and clock of the signed conversation.
 const VECTOR_KEY: &[u8] = b"litee-protocol-vector-key-32byte";
 const VECTOR_TIME_MS: u64 = 1_800_000_000_000;
@@ -296,20 +322,7 @@ fn play() -> Vec<Vector> {
     let mut vectors = Vec::new();
     for (name, description, bytes) in script() {
         let reply = service.handle(&bytes);
-        vectors.push(Vector {
-            name: format!("{name}.request"),
-            kind: "request",
-            description: description.to_string(),
-            bytes,
-            auth: None,
-        });
-        vectors.push(Vector {
-            name: format!("{name}.reply"),
-            kind: "reply",
-            description: format!("the reply to {name}.request"),
-            bytes: reply,
-            auth: None,
-        });
+        vectors.extend(exchange(name, description, bytes, None, reply));
     }
     std::fs::remove_dir_all(dir).expect("cleanup");
     vectors.extend(play_signed());
@@ -360,20 +373,7 @@ fn play_signed() -> Vec<Vector> {
     for (name, description, bytes, key) in steps {
         let auth = key.map(|key| (auth::sign(key, &bytes, now), key));
         let reply = service.handle_at(&bytes, auth.as_ref().map(|(f, _)| f.as_slice()), now);
-        vectors.push(Vector {
-            name: format!("{name}.request"),
-            kind: "request",
-            description: description.to_string(),
-            bytes,
-            auth,
-        });
-        vectors.push(Vector {
-            name: format!("{name}.reply"),
-            kind: "reply",
-            description: format!("the reply to {name}.request"),
-            bytes: reply,
-            auth: None,
-        });
+        vectors.extend(exchange(name, description, bytes, auth, reply));
     }
     vectors
 }
