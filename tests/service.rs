@@ -220,3 +220,28 @@ fn a_snapshot_of_every_run_writes_only_the_changed_ones() {
     assert_eq!(snapshot(&mut service, 6), 0);
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn a_rollout_shape_that_names_huge_sides_without_data_is_refused_before_anything_is_built() {
+    // 0 steps of 2^40 envs holds no data, so it decodes; building one env id
+    // per env would need 8 TB. So would 2^33 envs of rows of length 0.
+    let mut service = service_with_a_run(Settings::default());
+    let before = state(&service);
+    for (seq, shape, code) in [
+        (2, vec![0, 1 << 40, 3], "empty_batch"),
+        (3, vec![1 << 40, 0, 3], "empty_batch"),
+        (4, vec![1, 1 << 33, 0], "batch_too_large"),
+    ] {
+        let rollout = Request {
+            embeddings: Some(Embeddings {
+                dtype: "f64".into(),
+                shape,
+                data: serde_bytes::ByteBuf::new(),
+            }),
+            ..request(seq, "observe_rollout")
+        };
+        let reply: Reply = decode(&service.handle(&encode(&rollout).unwrap())).unwrap();
+        assert_eq!(reply.error.unwrap().code, code);
+        assert_eq!(state(&service), before);
+    }
+}

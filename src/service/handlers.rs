@@ -152,11 +152,17 @@ impl Service {
             .any_shape_checked()
             .map_err(Refusal::BadEmbeddings)?;
         let [steps, envs, dim] = rollout_sides(&shape)?;
+        let count = steps.saturating_mul(envs);
+        // Sized before anything is built from it: a shape of 0 steps can
+        // name any number of envs with no data at all.
+        if count == 0 {
+            return Err(crate::Error::EmptyBatch.into());
+        }
+        self.check_size(count, dim)?;
         let ids: Vec<u64> = match &request.env_ids {
             Some(ids) => ids.clone(),
             None => (0..envs as u64).collect(),
         };
-        let count = steps.saturating_mul(envs);
         // Two flags per row besides the batch's own needs.
         let need = self.check_batch(name, count, dim, Use::Observe(Some(&ids)))? + 2 * count as u64;
         self.reserve(need, format!("a rollout of {count} rows"))?;
@@ -182,22 +188,7 @@ impl Service {
     /// size and work against this server's limits, its row length, and the
     /// env ids an observe would keep mid-episode. Returns the bytes it needs.
     fn check_batch(&self, name: &str, count: usize, dim: usize, use_: Use) -> Result<u64, Refusal> {
-        if count > self.settings.max_batch {
-            return Err(Refusal::BatchTooLarge {
-                rows: count,
-                limit: self.settings.max_batch,
-            });
-        }
-        let work = (count as u64).saturating_mul((dim as u64).saturating_mul(dim as u64));
-        let max_work = self.settings.max_work;
-        if work > max_work {
-            return Err(Refusal::TooMuchWork {
-                rows: count,
-                dim,
-                work,
-                limit: max_work,
-            });
-        }
+        self.check_size(count, dim)?;
         let engine = self.runs.get(name)?;
         let config = engine.config();
         if dim != config.dim {
@@ -228,6 +219,28 @@ impl Service {
                 + 8 * (dim * dim) as u64;
         }
         Ok(need)
+    }
+
+    /// A batch of `count` rows of length `dim` within `--max-batch` and
+    /// `--max-work`.
+    fn check_size(&self, count: usize, dim: usize) -> Result<(), Refusal> {
+        if count > self.settings.max_batch {
+            return Err(Refusal::BatchTooLarge {
+                rows: count,
+                limit: self.settings.max_batch,
+            });
+        }
+        let work = (count as u64).saturating_mul((dim as u64).saturating_mul(dim as u64));
+        let max_work = self.settings.max_work;
+        if work > max_work {
+            return Err(Refusal::TooMuchWork {
+                rows: count,
+                dim,
+                work,
+                limit: max_work,
+            });
+        }
+        Ok(())
     }
 
     /// Book-keeping after run `name` observed a batch: one more batch, and

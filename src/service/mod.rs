@@ -34,13 +34,14 @@ const DECODE_GROWTH: u64 = 8;
 const STATE_COPIES: u64 = 3;
 
 /// About how many bytes the reply to `request` takes: a few fields, and
-/// three `f64` per row for a batch.
-fn reply_estimate(request: &Request) -> u64 {
-    let rows = request
-        .embeddings
-        .as_ref()
-        .and_then(|e| e.shape.first().copied())
-        .unwrap_or(0);
+/// three `f64` per row for a batch (every entry of its shape but the row
+/// length; a batch over `max_batch` rows gets a short refusal).
+fn reply_estimate(request: &Request, max_batch: usize) -> u64 {
+    let rows = request.embeddings.as_ref().map_or(0, |e| {
+        let leading = &e.shape[..e.shape.len().saturating_sub(1)];
+        leading.iter().fold(1u64, |n, &side| n.saturating_mul(side))
+    });
+    let rows = if rows > max_batch as u64 { 0 } else { rows };
     1024u64.saturating_add(rows.saturating_mul(24))
 }
 
@@ -260,9 +261,11 @@ impl Service {
             Err(r) => return refuse(r),
         };
         if op.replays()
-            && !self
-                .replies
-                .make_room(&client, reply_estimate(&request), now)
+            && !self.replies.make_room(
+                &client,
+                reply_estimate(&request, self.settings.max_batch),
+                now,
+            )
         {
             let limits = self.settings.replay;
             return refuse(Refusal::ReplayCacheFull {
