@@ -18,7 +18,7 @@ command -v cargo-afl >/dev/null || cargo install cargo-afl --locked --version 0.
 cd "$root/fuzz"
 cargo afl build --release --quiet
 "$root/.venv/bin/python" make_seeds.py
-export AFL_NO_UI=1 AFL_SKIP_CPUFREQ=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 AFL_BENCH_UNTIL_CRASH=0
+export AFL_NO_UI=1 AFL_SKIP_CPUFREQ=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1
 printf '%-16s %12s %10s %9s %8s %6s\n' target executions execs/s coverage crashes hangs
 mkdir -p out
 for target in "${targets[@]}"; do

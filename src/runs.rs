@@ -162,7 +162,6 @@ impl Runs {
                 requested: Box::new(config),
             });
         }
-        config.validate()?;
         self.check_room(&config)?;
         let engine = Engine::new(config)?;
         self.runs.insert(
@@ -188,7 +187,18 @@ impl Runs {
         Ok(())
     }
 
+    /// Whether a new run `name` of `config` may be made: the name valid, the
+    /// config's fields in range, its `dim` within this host's limit, and
+    /// room for one more run.
+    pub fn check_new(&self, name: &str, config: &Config) -> Result<(), RunError> {
+        if !valid_run_name(name) {
+            return Err(RunError::BadName(name.to_string()));
+        }
+        self.check_room(config)
+    }
+
     fn check_room(&self, config: &Config) -> Result<(), RunError> {
+        config.validate()?;
         if config.dim > self.limits.max_dim {
             return Err(RunError::DimTooLarge {
                 dim: config.dim,

@@ -245,3 +245,30 @@ fn a_rollout_shape_that_names_huge_sides_without_data_is_refused_before_anything
         assert_eq!(state(&service), before);
     }
 }
+
+#[test]
+fn an_open_of_a_huge_dim_is_refused_by_its_config_before_its_bytes_are_counted() {
+    // Found by the handle_requests fuzzer: the memory a run of dim
+    // 1,636,125,188 would hold overflowed u64 (a panic where overflow is
+    // checked) before the config was ever checked.
+    let mut service = Service::new(Settings {
+        limits: litee::runs::Limits {
+            max_runs: 4,
+            max_dim: 1024,
+        },
+        ..Settings::default()
+    })
+    .unwrap();
+    for (seq, dim, code) in [
+        (1, 1_636_125_188, "invalid_config"),
+        (2, 4096, "dim_too_large"),
+    ] {
+        let open = Request {
+            config: Some(WireConfig::from_config(&Config::new(dim))),
+            ..request(seq, "open")
+        };
+        let reply: Reply = decode(&service.handle(&encode(&open).unwrap())).unwrap();
+        assert_eq!(reply.error.unwrap().code, code, "dim {dim}");
+    }
+    assert_eq!(service.runs().len(), 0);
+}

@@ -126,7 +126,13 @@ pub const MAX_PENDING_ROWS: usize = 256;
 /// `d×d`), the pending rows and their solved rows (`d×capacity` each) and `S`.
 pub fn matrix_bytes(dim: usize) -> u64 {
     let (d, k) = (dim as u64, pending_capacity(dim) as u64);
-    8 * (3 * d * d + 2 * d * k + k * k)
+    // Saturating: a host asks this of a dim before it has refused it.
+    let square = d.saturating_mul(d);
+    let values = square
+        .saturating_mul(3)
+        .saturating_add(d.saturating_mul(k).saturating_mul(2))
+        .saturating_add(k * k);
+    values.saturating_mul(8)
 }
 
 /// `b` of each row against `A = λI`, exactly as a fresh [`Covariance`]

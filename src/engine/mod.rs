@@ -238,7 +238,7 @@ impl Engine {
     /// matrices, re-anchoring included: what a host counts against its
     /// memory budget before it lets a run grow.
     pub fn bytes_with(config: &Config, matrices: usize) -> u64 {
-        RUN_BYTES + matrices as u64 * matrix_bytes(config.dim)
+        RUN_BYTES.saturating_add((matrices as u64).saturating_mul(matrix_bytes(config.dim)))
     }
 
     /// The most bytes this run's state holds now.

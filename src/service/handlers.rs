@@ -93,6 +93,8 @@ impl Service {
             Some(config) => {
                 let config = config.to_config()?;
                 if self.runs.get(name).is_err() {
+                    // Checked first: the bytes of a run of any dim are not.
+                    self.runs.check_new(name, &config)?;
                     let matrices = usize::from(config.scope == Scope::Run);
                     let need = Engine::bytes_with(&config, matrices);
                     self.reserve(need, format!("a run of dim {}", config.dim))?;
