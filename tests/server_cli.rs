@@ -68,20 +68,7 @@ fn answers_a_ping_over_tcp_and_stops_on_sigterm() {
     let socket = context.socket(zmq::DEALER).unwrap();
     socket.set_rcvtimeo(5000).unwrap();
     socket.connect(&endpoint).unwrap();
-    let ping = Request {
-        v: 1,
-        client: "rust".into(),
-        seq: 1,
-        op: "ping".into(),
-        run: None,
-        config: None,
-        embeddings: None,
-        env_ids: None,
-        state: None,
-        observed: None,
-        episode_ends: None,
-    };
-    socket.send(encode(&ping).unwrap(), 0).unwrap();
+    socket.send(ping(1), 0).unwrap();
     let reply: Reply = decode(&socket.recv_bytes(0).unwrap()).unwrap();
     assert!(reply.ok);
     assert_eq!(reply.seq, Some(1));
@@ -96,7 +83,7 @@ fn answers_a_ping_over_tcp_and_stops_on_sigterm() {
 fn ping(seq: u64) -> Vec<u8> {
     encode(&Request {
         v: 1,
-        client: "signed".into(),
+        client: "rust".into(),
         seq,
         op: "ping".into(),
         run: None,

@@ -61,37 +61,32 @@ fn probe(fixture: &Value) -> (Vec<f64>, Vec<u64>) {
     (flat, ids)
 }
 
+/// Checks each per-row result's bits against the fixture's hex.
+fn check_results(name: &str, want: &Value, got: &litee::Bonuses) {
+    for (field, values) in [
+        ("variance", &got.variance),
+        ("bonus", &got.bonus),
+        ("reward", &got.reward),
+    ] {
+        assert_eq!(
+            want[field].as_str().unwrap(),
+            hex_f64(values),
+            "{name}: {field}"
+        );
+    }
+}
+
 /// Observes and queries the probe, checking every result's bits against
 /// the fixture's.
 fn check_continues(name: &str, fixture: &Value, mut engine: Engine) {
     let (rows, ids) = probe(fixture);
     let dim = engine.config().dim;
     let observed = engine.observe(&rows, Some(&ids)).expect("observe");
-    for (field, values) in [
-        ("variance", &observed.variance),
-        ("bonus", &observed.bonus),
-        ("reward", &observed.reward),
-    ] {
-        assert_eq!(
-            fixture["observed"][field].as_str().unwrap(),
-            hex_f64(values),
-            "{name}: observed {field}"
-        );
-    }
+    check_results(name, &fixture["observed"], &observed);
     let queried = engine
         .query(&rows[..3 * dim], Some(&ids[..3]))
         .expect("query");
-    for (field, values) in [
-        ("variance", &queried.variance),
-        ("bonus", &queried.bonus),
-        ("reward", &queried.reward),
-    ] {
-        assert_eq!(
-            fixture["queried"][field].as_str().unwrap(),
-            hex_f64(values),
-            "{name}: queried {field}"
-        );
-    }
+    check_results(name, &fixture["queried"], &queried);
     let stats = engine.stats();
     let want = &fixture["stats_after"];
     assert_eq!(stats.rows, want["rows"].as_u64().unwrap(), "{name}");
