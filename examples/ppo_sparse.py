@@ -11,10 +11,22 @@ results as a `litee.wrappers.VectorLiteeBonus` stepping through it. With
 `--litee-plus`, a Litee+ inverse-dynamics head
 (`litee.torch.InverseDynamicsHead`) is trained beside the agent on
 (phi(s_t), phi(s_t+1)) -> a_t, and the bonus is computed on its projection
-W_u phi(s_t+1). Episodic returns are the env's own. The curve goes to a CSV
-and to TensorBoard.
+W_u phi(s_t+1). With `--litee-encoder` (E3B: use it with `--litee-preset
+e3b`), the bonus is computed instead on the embedding psi(s_t+1) of a
+separate `litee.torch.InverseDynamicsEncoder`, trained by its own optimiser
+on the inverse-dynamics loss alone. With `--rnd` (a baseline for the study,
+not litee), the bonus is Random Network Distillation's, as in CleanRL's
+ppo_rnd_envpool.py: a predictor's squared error against a fixed random
+target net on the normalised next observation, divided by the running std
+of the discounted intrinsic return; one value head learns from
+r + rnd_coef * intrinsic (CleanRL learns two heads and weighs their
+advantages 2 : 1, extrinsic to intrinsic, which rnd_coef 0.5 mirrors).
+Episodic returns are the env's own. The curve goes to a CSV and to
+TensorBoard.
 
     python examples/ppo_sparse.py --litee ts --litee-plus --total-timesteps 150000
+    python examples/ppo_sparse.py --litee-preset e3b --litee-encoder
+    python examples/ppo_sparse.py --litee off --rnd
 """
 
 from __future__ import annotations
@@ -40,7 +52,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 import litee
-from litee.torch import InverseDynamicsHead
+from litee.torch import InverseDynamicsEncoder, InverseDynamicsHead
 
 
 def parse_args(argv=None):
@@ -52,6 +64,13 @@ def parse_args(argv=None):
     p.add_argument("--litee-plus", action="store_true", help="train a Litee+ inverse-dynamics head, bonus on W_u phi")
     p.add_argument("--litee-plus-dim", type=int, default=16, help="d~, the projection's width")
     p.add_argument("--idm-coef", type=float, default=1.0, help="weight of the inverse-dynamics loss")
+    p.add_argument("--litee-encoder", action="store_true", help="E3B: the bonus on a separate encoder's embedding")
+    p.add_argument("--encoder-dim", type=int, default=64, help="the encoder's embedding width")
+    p.add_argument("--encoder-learning-rate", type=float, default=1e-4, help="its Adam's (E3B's: 1e-4)")
+    p.add_argument("--rnd", action="store_true", help="the RND baseline instead of a litee bonus")
+    p.add_argument("--rnd-coef", type=float, default=0.5, help="weight of RND's normalised intrinsic reward")
+    p.add_argument("--rnd-gamma", type=float, default=0.99, help="discount of RND's intrinsic return")
+    p.add_argument("--rnd-update-proportion", type=float, default=0.25, help="share of samples training the predictor")
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--num-steps", type=int, default=128, help="steps per env per rollout")
     p.add_argument("--learning-rate", type=float, default=2.5e-4)
@@ -69,12 +88,17 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     args.litee_config = litee.presets.from_arguments(args)  # None for --litee off
     args.litee = args.litee_config["mode"] if args.litee_config else "off"
-    if args.litee_plus and args.litee == "off":
-        p.error("--litee-plus needs a bonus: --litee ucb or ts")
+    if (args.litee_plus or args.litee_encoder) and args.litee == "off":
+        p.error("--litee-plus and --litee-encoder need a bonus: --litee ucb or ts")
+    if args.litee_plus and args.litee_encoder:
+        p.error("--litee-plus and --litee-encoder are two embeddings for the bonus: pick one")
+    if args.rnd and args.litee != "off":
+        p.error("--rnd is a bonus of its own: use it with --litee off")
     args.batch_size = args.num_envs * args.num_steps
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = max(1, args.total_timesteps // args.batch_size)
-    args.variant = "off" if args.litee == "off" else args.litee + ("-plus" if args.litee_plus else "")
+    embedding = "-plus" if args.litee_plus else "-encoder" if args.litee_encoder else ""
+    args.variant = "rnd" if args.rnd else "off" if args.litee == "off" else args.litee + embedding
     return args
 
 
@@ -128,6 +152,63 @@ class Agent(nn.Module):
         return action, probs.log_prob(action), probs.entropy(), self.get_value(x, phi)
 
 
+class RunningMeanStd:
+    """Running mean and variance, merged batch by batch (as CleanRL's and gymnasium's)."""
+
+    def __init__(self, shape=()):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+
+    def update(self, x):
+        batch_mean, batch_var, n = x.mean(0), x.var(0), len(x)
+        delta, total = batch_mean - self.mean, self.count + n
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
+
+
+class RND(nn.Module):
+    """Random Network Distillation: a predictor trained to match a fixed, randomly initialised target."""
+
+    def __init__(self, obs_dim, features=64):
+        super().__init__()
+
+        def net():
+            return nn.Sequential(layer_init(nn.Linear(obs_dim, 64)), nn.ReLU(), layer_init(nn.Linear(64, features)))
+
+        self.target, self.predictor = net(), net()
+        self.target.requires_grad_(False)
+        self.obs_rms = RunningMeanStd(obs_dim)
+        self.return_rms = RunningMeanStd()
+        self.discounted = None  # each env's running discounted intrinsic return
+
+    def normalized(self, obs):
+        mean = torch.as_tensor(self.obs_rms.mean, dtype=torch.float32)
+        std = torch.as_tensor(np.sqrt(self.obs_rms.var), dtype=torch.float32)
+        return ((obs - mean) / std).clamp(-5, 5)
+
+    def error(self, obs):
+        """Each observation's squared prediction error (halved), CleanRL's intrinsic reward."""
+        x = self.normalized(obs)
+        return (self.predictor(x) - self.target(x)).pow(2).sum(-1) / 2
+
+    def rollout_rewards(self, next_obs, gamma):
+        """Normalised intrinsic rewards of a (steps, envs, obs) rollout of next observations."""
+        self.obs_rms.update(next_obs.reshape(-1, next_obs.shape[-1]).numpy())
+        with torch.no_grad():
+            rewards = self.error(next_obs).numpy().astype(np.float64)
+        returns = []
+        for step_rewards in rewards:  # non-episodic, as in CleanRL: no reset at episode ends
+            self.discounted = step_rewards if self.discounted is None else self.discounted * gamma + step_rewards
+            returns.append(self.discounted)
+        self.return_rms.update(np.concatenate(returns))
+        return rewards / np.sqrt(self.return_rms.var)
+
+    def loss(self, next_obs, proportion, generator):
+        """The predictor's loss on a random `proportion` of the batch."""
+        errors = self.error(next_obs)
+        keep = (torch.rand(len(errors), generator=generator) < proportion).float()
+        return (errors * keep).sum() / keep.sum().clamp(min=1.0)
+
+
 def to_tensor(obs):
     return torch.as_tensor(np.asarray(obs), dtype=torch.float32) / 10.0  # MiniGrid codes are small integers
 
@@ -151,14 +232,19 @@ def main(argv=None):
     num_actions = int(envs.single_action_space.n)
     agent = Agent(obs_dim, num_actions)
     head = InverseDynamicsHead(64, num_actions=num_actions, projection_dim=args.litee_plus_dim, hidden_dim=32)
+    rnd = RND(obs_dim) if args.rnd else None
     trained = list(agent.parameters()) + (list(head.parameters()) if args.litee_plus else [])
+    trained += list(rnd.predictor.parameters()) if rnd else []
     optimizer = optim.Adam(trained, lr=args.learning_rate, eps=1e-5)
+    encoder = InverseDynamicsEncoder(obs_dim, num_actions=num_actions, embedding_dim=args.encoder_dim)
+    encoder_optimizer = optim.Adam(encoder.parameters(), lr=args.encoder_learning_rate)
+    rnd_generator = torch.Generator().manual_seed(args.seed)
 
     bonus = None
     if args.litee != "off":
         run_name = None if args.litee_backend == "embedded" else f"{run_dir.name}-{os.getpid()}"
         bonus = litee.Bonus(
-            dim=args.litee_plus_dim if args.litee_plus else 64,
+            dim=args.litee_plus_dim if args.litee_plus else args.encoder_dim if args.litee_encoder else 64,
             **args.litee_config,
             seed=args.seed,
             backend=args.litee_backend,
@@ -215,7 +301,7 @@ def main(argv=None):
                 for i in np.flatnonzero(final.get("_episode", [])):
                     iteration_returns.append(float(final["episode"]["r"][i]))
             true_next_obs[step] = to_tensor(real_next)
-            if done.any() and bonus is not None:
+            if done.any() and bonus is not None and not args.litee_encoder:
                 with torch.no_grad():  # terminal observations: the agent never acts on them
                     next_phis[step] = agent.critic_embedding(true_next_obs[step])
             env_rewards[step] = reward
@@ -228,12 +314,19 @@ def main(argv=None):
         if not next_done.any():
             next_phis[-1] = phi
 
-        # The Litee (or Litee+: W_u phi) bonus of the whole rollout, in one call.
+        # The Litee (Litee+: W_u phi; E3B: psi) bonus of the whole rollout, in one call.
         bonus_deltas = np.zeros_like(env_rewards)
+        episode_ends = torch.cat([dones[1:], next_done[None]]).numpy() == 1
         if bonus is not None:
-            embeddings = head.bonus_embedding(next_phis) if args.litee_plus else next_phis.numpy()
-            episode_ends = torch.cat([dones[1:], next_done[None]]).numpy() == 1
+            if args.litee_plus:
+                embeddings = head.bonus_embedding(next_phis)
+            elif args.litee_encoder:
+                embeddings = encoder.bonus_embedding(true_next_obs)
+            else:
+                embeddings = next_phis.numpy()
             bonus_deltas = bonus.observe_rollout(embeddings, episode_ends=episode_ends).reward
+        elif rnd is not None:
+            bonus_deltas = args.rnd_coef * rnd.rollout_rewards(true_next_obs, args.rnd_gamma)
         rewards = torch.as_tensor(env_rewards + bonus_deltas, dtype=torch.float32)
 
         # Generalized advantage estimation (on the shaped reward).
@@ -286,10 +379,20 @@ def main(argv=None):
                     idm_loss = head.loss(phi_t, phi_next, b_actions[mb_inds])
                     loss = loss + args.idm_coef * idm_loss
                     idm_losses.append(idm_loss.item())
+                if rnd is not None:
+                    loss = loss + rnd.loss(b_next_obs[mb_inds], args.rnd_update_proportion, rnd_generator)
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(trained, args.max_grad_norm)
                 optimizer.step()
+                if args.litee_encoder:
+                    # E3B: the encoder learns from its inverse-dynamics loss alone, with its own optimiser.
+                    encoder_loss = encoder.loss(b_obs[mb_inds], b_next_obs[mb_inds], b_actions[mb_inds])
+                    encoder_optimizer.zero_grad()
+                    encoder_loss.backward()
+                    nn.utils.clip_grad_norm_(encoder.parameters(), args.max_grad_norm)
+                    encoder_optimizer.step()
+                    idm_losses.append(encoder_loss.item())
 
         sps = global_step / (time.time() - start_time)
         mean_bonus = float(bonus_deltas.mean())
@@ -325,6 +428,8 @@ def main(argv=None):
     if args.litee_plus:
         share = head.num_parameters() / agent_parameters
         print(f"  litee+ head:     {head.num_parameters()} parameters ({share:.1%} of the agent's {agent_parameters})")
+    if args.litee_encoder:
+        print(f"  e3b encoder:     {encoder.num_parameters()} parameters, embedding width {encoder.embedding_dim}")
     print(f"  curve:           {run_dir / 'curve.csv'} (TensorBoard logs in {run_dir})")
     summary = {  # what the study runner, the benches and the tests read
         "example": "ppo_sparse",
@@ -340,8 +445,21 @@ def main(argv=None):
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"  summary:         {run_dir / 'summary.json'}")
-    last_rollout = {"true_next_obs": true_next_obs, "next_phis": next_phis}
-    return {"agent": agent, "bonus": bonus, "recent_returns": list(recent_returns), "last_rollout": last_rollout}
+    last_rollout = {
+        "true_next_obs": true_next_obs,
+        "next_phis": next_phis,
+        "env_rewards": env_rewards,
+        "rewards": rewards,
+        "episode_ends": episode_ends,
+    }
+    return {
+        "agent": agent,
+        "bonus": bonus,
+        "encoder": encoder if args.litee_encoder else None,
+        "rnd": rnd,
+        "recent_returns": list(recent_returns),
+        "last_rollout": last_rollout,
+    }
 
 
 if __name__ == "__main__":

@@ -10,10 +10,12 @@ next to them:
   steps, with its 95% confidence band over seeds (Student t) for variants
   with at least 5 seeds (fewer, a pilot, is a dotted line);
 - results.md: per variant, the final return (the mean over the last 10% of
-  the budget) +- 95% CI, its difference to `off` +- 95% CI (Welch) and the
-  verdict it supports (gain or loss when the interval excludes 0), the area
-  under the curve (the mean return over the whole budget), wall time and
-  steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
+  the budget) +- 95% CI, its difference to `off` and to `e3b` +- 95% CI
+  (Welch) and the verdict each supports (gain or loss when the interval
+  excludes 0), the area under the curve (the mean return over the whole
+  budget), the frames each seed took to first reach half the best return
+  any variant's mean curve reaches on the task (the whole budget for a seed
+  that never does) +- 95% CI, wall time and steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
   same seed, where both ran in the same invocation (side by side, so under
   similar load; each run records its invocation), mean +- 95% CI; then each
   seed's final return.
@@ -53,6 +55,22 @@ MUJOCO_VARIANTS = {
 }
 EPISODE_STD = ["--litee", "ucb", "--litee-scope", "episode", "--litee-normalize", "std"]
 
+# The sparse-reward study: no bonus, litee's preset, Litee+, E3B (its preset on
+# its own inverse-dynamics encoder) and RND (CleanRL's semantics), one PPO.
+SPARSE_VARIANTS = {
+    "off": ["--litee", "off"],
+    "sparse": ["--litee-preset", "sparse"],  # ts, alpha 0.005, run scope
+    "litee+": ["--litee", "ts", "--litee-alpha", "0.005", "--litee-plus"],
+    "e3b": ["--litee-preset", "e3b", "--litee-encoder"],
+    "rnd": ["--litee", "off", "--rnd"],
+}
+
+
+def sparse_task(env_id: str, budget: int) -> dict:
+    """A sparse-study task: ppo_sparse.py on `env_id` for `budget` frames, every SPARSE_VARIANTS variant."""
+    return {"script": "ppo_sparse.py", "args": ["--env-id", env_id], "budget": budget, "variants": SPARSE_VARIANTS}
+
+
 TASKS = {
     "swimmer-ppo": {
         "script": "ppo_continuous.py",
@@ -72,9 +90,7 @@ TASKS = {
         "args": ["--env-id", "MiniGrid-DoorKey-8x8-v0"],
         "budget": 500_000,
         "variants": {
-            "off": ["--litee", "off"],
-            "sparse": ["--litee-preset", "sparse"],  # ts, alpha 0.005, run scope
-            "litee+": ["--litee", "ts", "--litee-alpha", "0.005", "--litee-plus"],
+            **SPARSE_VARIANTS,
             "ucb-run": ["--litee", "ucb", "--litee-alpha", "0.005"],
             "ucb-episode-std-0.001": EPISODE_STD + ["--litee-alpha", "0.001"],
             "ucb-episode-std-0.005": EPISODE_STD + ["--litee-alpha", "0.005"],
@@ -91,6 +107,13 @@ TASKS = {
         "budget": 30_000,
         "variants": MUJOCO_VARIANTS,
     },
+    # Tasks where plain PPO does not solve the task at the budget (issue 17).
+    "doorkey8-1m-ppo": sparse_task("MiniGrid-DoorKey-8x8-v0", 1_000_000),
+    "doorkey16-ppo": sparse_task("MiniGrid-DoorKey-16x16-v0", 2_000_000),
+    "keycorridor-s3r2-ppo": sparse_task("MiniGrid-KeyCorridorS3R2-v0", 1_000_000),
+    "keycorridor-s3r3-ppo": sparse_task("MiniGrid-KeyCorridorS3R3-v0", 2_000_000),
+    "multiroom-n4s5-ppo": sparse_task("MiniGrid-MultiRoom-N4-S5-v0", 2_000_000),
+    "obstructedmaze-1dl-ppo": sparse_task("MiniGrid-ObstructedMaze-1Dl-v0", 2_000_000),
     # The issue's report: plain PPO solves DoorKey-6x6 at 400k frames, and a
     # run-scope UCB bonus at alpha 0.05 stopped two of three seeds solving.
     "doorkey6-ppo": {
@@ -166,20 +189,17 @@ def report(name: str, task: dict, folder: Path) -> str:
     import matplotlib.pyplot as plt
 
     grid = np.linspace(0, task["budget"], 101)[1:]
-    rows, figure = [], plt.figure(figsize=(6, 4))
-    finals, speeds, per_seed = {}, {}, {}
+    figure = plt.figure(figsize=(6, 4))
+    stacks, finals, aucs, walls, speeds, per_seed = {}, {}, {}, {}, {}, {}
     for variant in task["variants"]:
-        curves, final, auc, sps, wall, seeds = [], [], [], {}, [], []
+        curves, seeds, sps, wall = [], [], {}, []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
             seconds = read_wall(path.parent)
             if math.isnan(seconds):
                 print(f"skipping {path.parent.name}: it did not finish", file=sys.stderr)
                 continue
             steps, values, speed = read_curve(path)
-            curve = np.interp(grid, steps, values)
-            curves.append(curve)
-            final.append(curve[grid >= 0.9 * task["budget"]].mean())
-            auc.append(curve.mean())
+            curves.append(np.interp(grid, steps, values))
             seeds.append(int(path.parent.name.split("__")[1]))
             sps[seeds[-1]] = (speed, read_invocation(path.parent))
             wall.append(seconds)
@@ -193,9 +213,10 @@ def report(name: str, task: dict, folder: Path) -> str:
             plt.fill_between(grid, mean - half, mean + half, alpha=0.2)
         else:  # a pilot: its interval would swamp the figure
             plt.plot(grid, mean, linestyle=":", linewidth=1, label=f"{variant} (n={len(curves)}, no band)")
-        finals[variant], speeds[variant] = np.array(final), sps
-        per_seed[variant] = sorted(zip(seeds, final))
-        rows.append((variant, len(curves), mean_ci(np.array(final)), mean_ci(np.array(auc)), np.nanmean(wall)))
+        stacks[variant], speeds[variant], walls[variant] = stack, sps, np.nanmean(wall)
+        finals[variant] = stack[:, grid >= 0.9 * task["budget"]].mean(1)
+        aucs[variant] = stack.mean(1)
+        per_seed[variant] = sorted(zip(seeds, finals[variant]))
     plt.xlabel("environment steps")
     plt.ylabel("episodic return (extrinsic)")
     plt.title(name)
@@ -203,29 +224,47 @@ def report(name: str, task: dict, folder: Path) -> str:
     plt.tight_layout()
     figure.savefig(folder / "curves.png", dpi=110)
 
+    # Frames to first reach half the best return any variant's mean curve reaches here;
+    # a seed that never does counts as the whole budget.
+    threshold = 0.5 * max((stack.mean(0).max() for stack in stacks.values()), default=0.0)
+
+    def frames_to_half(stack: np.ndarray) -> tuple[np.ndarray, int]:
+        reached = stack >= threshold
+        frames = np.where(reached.any(1), grid[reached.argmax(1)], task["budget"])
+        return frames, int(reached.any(1).sum())
+
+    def versus(variant: str, baseline: str) -> tuple[str, str]:
+        if variant == baseline or baseline not in finals or len(finals[variant]) < 2 or len(finals[baseline]) < 2:
+            return "—", "—"
+        diff, diff_ci = welch(finals[variant], finals[baseline])
+        verdict = "gain" if diff - diff_ci > 0 else "loss" if diff + diff_ci < 0 else "no clear difference"
+        return f"{diff:+.3g} ± {diff_ci:.3g}", verdict
+
     lines = [
         f"### {name}: {task['script']} {' '.join(task['args'])}, {task['budget']:,} steps",
         "",
-        "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | verdict | AUC ± 95% CI "
+        "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | verdict | vs e3b ± 95% CI | verdict "
+        f"| AUC ± 95% CI | frames to return {threshold:.3g} ± 95% CI (seeds reaching it) "
         "| wall s | steps/s | steps/s vs off, same seed and invocation |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for variant, n, (final, final_ci), (auc, auc_ci), wall in rows:
-        versus, verdict, speed = "—", "—", "—"
-        if variant != "off" and "off" in finals and n > 1 and len(finals["off"]) > 1:
-            diff, diff_ci = welch(finals[variant], finals["off"])
-            versus = f"{diff:+.3g} ± {diff_ci:.3g}"
-            verdict = "gain" if diff - diff_ci > 0 else "loss" if diff + diff_ci < 0 else "no clear difference"
+    for variant, stack in stacks.items():
+        final, final_ci = mean_ci(finals[variant])
+        auc, auc_ci = mean_ci(aucs[variant])
+        frames, reached = frames_to_half(stack)
+        frames_mean, frames_ci = mean_ci(frames)
         # Steps/s are compared only between runs of one invocation: they ran side by side.
-        off = speeds.get("off", {})
+        speed, off = "—", speeds.get("off", {})
         paired = [s for s, (_, made) in speeds[variant].items() if made and s in off and off[s][1] == made]
         if variant != "off" and paired:
             cost = np.array([speeds[variant][s][0] / off[s][0] - 1 for s in paired])
             mean, half = mean_ci(cost)
             speed = f"{mean:+.1%}" + (f" ± {half:.1%}" if len(paired) > 1 else "")
         lines.append(
-            f"| {variant} | {n} | {final:.3g} ± {final_ci:.3g} | {versus} | {verdict} | {auc:.3g} ± {auc_ci:.3g} "
-            f"| {wall:.0f} | {np.mean([sps for sps, _ in speeds[variant].values()]):,.0f} | {speed} |"
+            f"| {variant} | {len(stack)} | {final:.3g} ± {final_ci:.3g} | {' | '.join(versus(variant, 'off'))} "
+            f"| {' | '.join(versus(variant, 'e3b'))} | {auc:.3g} ± {auc_ci:.3g} "
+            f"| {frames_mean:,.0f} ± {frames_ci:,.0f} ({reached}/{len(stack)}) | {walls[variant]:.0f} "
+            f"| {np.mean([sps for sps, _ in speeds[variant].values()]):,.0f} | {speed} |"
         )
     lines += ["", "Final return of each seed:", ""]
     lines += [f"- {v}: " + ", ".join(f"{seed}: {value:.3g}" for seed, value in per_seed[v]) for v in per_seed]

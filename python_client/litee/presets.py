@@ -27,6 +27,11 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # Dense rewards (MuJoCo, PPO or SAC): a small optimistic bonus that shrinks
     # as the covariance fills. The paper's alpha of 0.1 did worse with SAC.
     "dense": {"ridge": 1.0, "alpha": 0.02, "mode": "ucb", "scope": "run", "form": "sqrt", "normalize": "none"},
+    # E3B, as its official code runs it on MiniHack: one matrix per episode and
+    # env, the quadratic form without a root, ridge 0.1, the intrinsic reward
+    # divided by its running std, coefficient 1. Its bonus is meant for an
+    # embedding of its own (litee.torch.InverseDynamicsEncoder), not the critic's.
+    "e3b": {"ridge": 0.1, "alpha": 1.0, "mode": "ucb", "scope": "episode", "form": "quadratic", "normalize": "std"},
 }
 
 NAMES = tuple(_PRESETS)
@@ -54,6 +59,11 @@ def sparse(**overrides: Any) -> dict[str, Any]:
 def dense(**overrides: Any) -> dict[str, Any]:
     """Settings for dense-reward tasks, such as PPO or SAC on MuJoCo."""
     return get("dense", **overrides)
+
+
+def e3b(**overrides: Any) -> dict[str, Any]:
+    """E3B's elliptical episodic bonus, for the embedding of an `InverseDynamicsEncoder` (README, "E3B")."""
+    return get("e3b", **overrides)
 
 
 def add_arguments(parser: argparse.ArgumentParser, preset: str) -> None:

@@ -1,14 +1,27 @@
-"""Litee+: an inverse-dynamics head on the critic's embedding (needs torch).
+"""Inverse-dynamics embeddings for the bonus (needs torch): Litee+'s head and E3B's encoder.
 
-The head (section 3.3 of "The Critic as an Explorer") projects the critic's
-embedding phi with a linear map W_u (d -> d~), then a small net v predicts
-the action taken between two consecutive states from
-[W_u phi(s_t), W_u phi(s_t+1)]. Its loss, added to the agent's, shapes the
-critic's embedding; the bonus is computed on W_u phi(s_t+1) instead of phi.
+Both predict the action taken between two consecutive states from their
+two embeddings; they differ in what is embedded.
 
-    head = InverseDynamicsHead.for_space(64, env.single_action_space)
-    loss = agent_loss + head.loss(phi_t, phi_next, actions)
-    envs = VectorLiteeBonus(envs, critic_embedding, bonus, head=head)
+- `InverseDynamicsHead`, Litee+ (section 3.3 of "The Critic as an Explorer"),
+  sits on the critic: it projects the critic's embedding phi with a linear
+  map W_u (d -> d~), then a small net v predicts the action from
+  [W_u phi(s_t), W_u phi(s_t+1)]. Its loss, added to the agent's, shapes the
+  critic's embedding; the bonus is computed on W_u phi(s_t+1) instead of phi.
+
+      head = InverseDynamicsHead.for_space(64, env.single_action_space)
+      loss = agent_loss + head.loss(phi_t, phi_next, actions)
+      envs = VectorLiteeBonus(envs, critic_embedding, bonus, head=head)
+
+- `InverseDynamicsEncoder`, E3B ("Exploration via Elliptical Episodic
+  Bonuses"), is a network of its own on the observation, trained only by its
+  inverse-dynamics loss (its own optimiser; the agent's loss never reaches
+  it). The bonus is computed on its embedding psi(s_t+1); with
+  `litee.presets.e3b()` the engine then computes E3B's bonus.
+
+      encoder = InverseDynamicsEncoder.for_spaces(env.single_observation_space, env.single_action_space)
+      envs = VectorLiteeBonus(envs, encoder.bonus_embedding, **litee.presets.e3b())
+      encoder_loss = encoder.loss(obs, next_obs, actions)  # its optimiser's step
 """
 
 from __future__ import annotations
@@ -21,6 +34,36 @@ from torch import nn
 from torch.nn import functional as F
 
 DEFAULT_PROJECTION = 256
+
+
+def _action_outputs(num_actions: int | None, action_dim: int | None) -> tuple[bool, int]:
+    """(discrete, how many outputs predict the action) for exactly one of the two."""
+    if (num_actions is None) == (action_dim is None):
+        raise ValueError("give exactly one of num_actions (discrete) or action_dim (continuous)")
+    return (True, num_actions) if num_actions is not None else (False, action_dim)
+
+
+def _space_actions(action_space: Any) -> dict[str, int]:
+    """The `num_actions` or `action_dim` keyword of a gymnasium `Discrete` or `Box` action space."""
+    if hasattr(action_space, "n"):
+        return {"num_actions": int(action_space.n)}
+    return {"action_dim": int(np.prod(action_space.shape))}
+
+
+def _action_loss(prediction: torch.Tensor, actions: torch.Tensor, discrete: bool) -> torch.Tensor:
+    """Cross-entropy for discrete actions; for continuous ones the squared error (the Gaussian
+    log-likelihood with a fixed variance, up to constants)."""
+    if discrete:
+        return F.cross_entropy(prediction, actions.long().reshape(-1))
+    return F.mse_loss(prediction, actions.reshape(prediction.shape).to(prediction.dtype))
+
+
+def _as_numpy(module: nn.Module, inputs: Any, forward) -> np.ndarray:
+    """`forward(inputs)` without gradients, on the module's dtype and device, as a numpy array."""
+    weight = next(module.parameters())
+    with torch.no_grad():
+        inputs = torch.as_tensor(inputs, dtype=weight.dtype, device=weight.device)
+        return forward(inputs).cpu().numpy()
 
 
 class InverseDynamicsHead(nn.Module):
@@ -48,11 +91,8 @@ class InverseDynamicsHead(nn.Module):
         hidden_dim: int = 64,
     ) -> None:
         super().__init__()
-        if (num_actions is None) == (action_dim is None):
-            raise ValueError("give exactly one of num_actions (discrete) or action_dim (continuous)")
-        self.discrete = num_actions is not None
+        self.discrete, outputs = _action_outputs(num_actions, action_dim)
         self.projection_dim = projection_dim or min(DEFAULT_PROJECTION, embedding_dim)
-        outputs = num_actions if self.discrete else action_dim
         self.projection = nn.Linear(embedding_dim, self.projection_dim, bias=False)
         self.predictor = nn.Sequential(
             nn.Linear(2 * self.projection_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, outputs)
@@ -61,9 +101,7 @@ class InverseDynamicsHead(nn.Module):
     @classmethod
     def for_space(cls, embedding_dim: int, action_space: Any, **kwargs: Any) -> InverseDynamicsHead:
         """A head for a gymnasium `Discrete` or `Box` action space."""
-        if hasattr(action_space, "n"):
-            return cls(embedding_dim, num_actions=int(action_space.n), **kwargs)
-        return cls(embedding_dim, action_dim=int(np.prod(action_space.shape)), **kwargs)
+        return cls(embedding_dim, **_space_actions(action_space), **kwargs)
 
     def project(self, phi: torch.Tensor) -> torch.Tensor:
         """W_u phi: the embedding Litee+ feeds to the bonus."""
@@ -75,18 +113,79 @@ class InverseDynamicsHead(nn.Module):
 
     def loss(self, phi_t: torch.Tensor, phi_next: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The mean inverse-dynamics loss of a batch, to add to the agent's loss."""
-        prediction = self(phi_t, phi_next)
-        if self.discrete:
-            return F.cross_entropy(prediction, actions.long().reshape(-1))
-        return F.mse_loss(prediction, actions.reshape(prediction.shape).to(prediction.dtype))
+        return _action_loss(self(phi_t, phi_next), actions, self.discrete)
 
     def bonus_embedding(self, phi: Any) -> np.ndarray:
         """W_u phi as a numpy array, without gradients: what the wrappers send."""
-        weight = self.projection.weight
-        with torch.no_grad():
-            phi = torch.as_tensor(phi, dtype=weight.dtype, device=weight.device)
-            return self.project(phi).cpu().numpy()
+        return _as_numpy(self, phi, self.project)
 
     def num_parameters(self) -> int:
         """How many parameters the head adds to the agent."""
+        return sum(p.numel() for p in self.parameters())
+
+
+class InverseDynamicsEncoder(nn.Module):
+    """E3B's encoder psi (an MLP on the flattened observation) and its inverse-dynamics net.
+
+    As in E3B's official code, psi ends in a ReLU and the inverse-dynamics net
+    is one hidden layer on [psi(s_t), psi(s_t+1)]. Train it with an optimiser
+    of its own on `loss`; E3B uses Adam at a learning rate of 1e-4.
+
+    Args:
+        observation_shape: the shape of one observation (an int for a flat one).
+        num_actions: for discrete actions, how many there are (cross-entropy loss).
+        action_dim: for continuous actions, their length (squared-error loss).
+        embedding_dim: the length of psi(s), the bonus embedding.
+        hidden_dim: the width of psi's two hidden layers and of the predictor's one.
+
+    Exactly one of `num_actions` and `action_dim` is given.
+    """
+
+    def __init__(
+        self,
+        observation_shape: int | tuple[int, ...],
+        *,
+        num_actions: int | None = None,
+        action_dim: int | None = None,
+        embedding_dim: int = 64,
+        hidden_dim: int = 64,
+    ) -> None:
+        super().__init__()
+        self.discrete, outputs = _action_outputs(num_actions, action_dim)
+        flat = isinstance(observation_shape, int)
+        self.observation_shape = (observation_shape,) if flat else tuple(observation_shape)
+        self.embedding_dim = embedding_dim
+        self.encoder = nn.Sequential(
+            nn.Linear(int(np.prod(self.observation_shape)), hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, embedding_dim),
+            nn.ReLU(),
+        )
+        self.predictor = nn.Sequential(
+            nn.Linear(2 * embedding_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, outputs)
+        )
+
+    @classmethod
+    def for_spaces(cls, observation_space: Any, action_space: Any, **kwargs: Any) -> InverseDynamicsEncoder:
+        """An encoder for a gymnasium `Box` observation space and a `Discrete` or `Box` action space."""
+        return cls(tuple(observation_space.shape), **_space_actions(action_space), **kwargs)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """psi(obs): each observation (the trailing `observation_shape` dimensions) flattened."""
+        batch = obs.shape[: obs.dim() - len(self.observation_shape)]
+        return self.encoder(obs.reshape(*batch, -1))
+
+    def loss(self, obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The mean inverse-dynamics loss of a batch of transitions (obs, action, next_obs)."""
+        prediction = self.predictor(torch.cat([self(obs), self(next_obs)], dim=-1))
+        return _action_loss(prediction, actions, self.discrete)
+
+    def bonus_embedding(self, obs: Any) -> np.ndarray:
+        """psi(obs) as a numpy array, without gradients: what the bonus is computed on."""
+        return _as_numpy(self, obs, self)
+
+    def num_parameters(self) -> int:
+        """How many parameters the encoder and its predictor have."""
         return sum(p.numel() for p in self.parameters())

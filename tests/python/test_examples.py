@@ -139,7 +139,16 @@ def test_off_policy_examples_honour_episode_scope(tmp_path, name):
     assert runs["episode"]["bonus"].stats()["rows"] == 450
 
 
-@pytest.mark.parametrize("variant", [["--litee", "off"], ["--litee", "ts"], ["--litee", "ts", "--litee-plus"]])
+SPARSE_VARIANTS = [
+    ["--litee", "off"],
+    ["--litee", "ts"],
+    ["--litee", "ts", "--litee-plus"],
+    ["--litee-preset", "e3b", "--litee-encoder"],
+    ["--litee", "off", "--rnd"],
+]
+
+
+@pytest.mark.parametrize("variant", SPARSE_VARIANTS)
 def test_ppo_sparse_trains_on_minigrid(tmp_path, variant):
     args = ["--total-timesteps", "2048", "--num-envs", "4", "--num-steps", "256", "--output", str(tmp_path)]
     run = subprocess.run(
@@ -151,13 +160,33 @@ def test_ppo_sparse_trains_on_minigrid(tmp_path, variant):
     )
     assert "MiniGrid-DoorKey-5x5-v0, PPO" in run.stdout
     assert ("litee+ head:" in run.stdout) == ("--litee-plus" in variant)
+    assert ("e3b encoder:" in run.stdout) == ("--litee-encoder" in variant)
     with open(tmp_path / "curve.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["global_step"]) for r in rows] == [1024, 2048]
     bonuses = [float(r["litee_bonus"]) for r in rows]
-    assert all(b == 0 for b in bonuses) if "off" in variant else any(b != 0 for b in bonuses)
-    if "--litee-plus" in variant:
+    if "off" in variant and "--rnd" not in variant:
+        assert all(b == 0 for b in bonuses)
+    elif "ts" in variant:
+        assert any(b != 0 for b in bonuses)  # zero-mean Thompson draws
+    else:
+        assert all(b > 0 for b in bonuses)
+    if "--litee-plus" in variant or "--litee-encoder" in variant:
         assert all(float(r["idm_loss"]) > 0 for r in rows)
+
+
+def test_rnd_pays_for_observations_its_predictor_has_not_learned(tmp_path):
+    # RND, the study's baseline: after training on a rollout the predictor's error,
+    # the intrinsic reward, is smaller on that rollout's observations than on unseen ones.
+    example = load_example("ppo_sparse")
+    args = ["--total-timesteps", "4096", "--num-envs", "4", "--num-steps", "256", "--litee", "off", "--rnd"]
+    run = example.main([*args, "--no-progress", "--output", str(tmp_path)])
+    seen = run["last_rollout"]["true_next_obs"].reshape(-1, 147)
+    unseen = torch.as_tensor(np.random.default_rng(0).integers(0, 11, seen.shape), dtype=torch.float32) / 10
+    with torch.no_grad():
+        assert run["rnd"].error(seen).mean() < run["rnd"].error(unseen).mean() / 2
+    shaped = run["last_rollout"]["rewards"].numpy() - run["last_rollout"]["env_rewards"]
+    assert np.all(shaped > 0) and run["bonus"] is None
 
 
 def test_examples_run_against_a_litee_server(tmp_path):
@@ -228,6 +257,9 @@ def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
         if line.startswith("| off") or line.startswith("| litee")
     ]
     assert [row.split("|")[1:3] for row in rows] == [[" off ", " 2 "], [" litee ", " 2 "]]
-    # litee's row carries its return difference, the verdict and its speed cost against off.
+    # litee's row carries its return difference, the verdict, the frames its seeds took
+    # to reach half the best mean return, and its speed cost against off; this task has no e3b.
     cells = rows[1].split("|")
-    assert "±" in cells[4] and cells[5].strip() in {"gain", "loss", "no clear difference"} and "%" in cells[9]
+    assert "±" in cells[4] and cells[5].strip() in {"gain", "loss", "no clear difference"}
+    assert cells[6].strip() == cells[7].strip() == "—"
+    assert cells[9].strip().endswith("/2)") and "%" in cells[12]
