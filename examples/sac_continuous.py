@@ -7,7 +7,15 @@ is the first soft Q-network's 256-unit penultimate layer on
 and the reward stored is r + alpha * bonus. Episodic returns are the env's
 own. The curve goes to a CSV and to TensorBoard.
 
+A long run can span several sittings: every --checkpoint-every steps the
+run folder's checkpoint.pt gets everything the run needs to go on (the
+networks, optimisers and entropy coefficient, the replay buffer, the bonus
+state, every random stream, the MuJoCo env's exact integration state and
+the curve so far), and --resume continues from it exactly as if the run had
+never stopped: the same transitions, weights and curve, bit for bit.
+
     python examples/sac_continuous.py --litee ucb --total-timesteps 100000
+    python examples/sac_continuous.py --total-timesteps 1000000 --output runs/sac1m --resume  # again after a stop
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from collections import deque
 from pathlib import Path
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -51,6 +60,8 @@ def parse_args(argv=None):
     p.add_argument("--alpha", type=float, default=0.2, help="entropy coefficient (tuned automatically by default)")
     p.add_argument("--no-autotune", action="store_true", help="keep the entropy coefficient fixed")
     p.add_argument("--log-every", type=int, default=1000, help="steps between CSV rows")
+    p.add_argument("--checkpoint-every", type=int, default=0, help="steps between checkpoints (MuJoCo envs; 0: none)")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint, if it has one")
     p.add_argument("--torch-threads", type=int, default=1)
     p.add_argument("--output", type=Path, default=None, help="run folder (default: runs/<env>__sac-<litee>__<seed>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (log lines instead)")
@@ -58,6 +69,15 @@ def parse_args(argv=None):
     args.litee_config = litee.presets.from_arguments(args)  # None for --litee off
     args.litee = args.litee_config["mode"] if args.litee_config else "off"
     return args
+
+
+# The options a checkpoint's run must share with the run resuming it: all but
+# where it goes, how it shows progress and how often it checkpoints.
+NOT_RUN_OPTIONS = {"output", "no_progress", "checkpoint_every", "resume", "litee_backend"}
+
+
+def run_options(args):
+    return {key: value for key, value in vars(args).items() if key not in NOT_RUN_OPTIONS}
 
 
 class ReplayBuffer:
@@ -79,8 +99,43 @@ class ReplayBuffer:
 
     def sample(self, batch_size):
         idx = self.rng.integers(0, min(self.count, self.size), batch_size)
-        fields = (self.obs, self.actions, self.rewards, self.next_obs, self.terminated)
-        return [torch.as_tensor(f[idx]) for f in fields]
+        return [torch.as_tensor(f[idx]) for f in self.fields()]
+
+    def fields(self):
+        return self.obs, self.actions, self.rewards, self.next_obs, self.terminated
+
+    def state_dict(self):
+        held = min(self.count, self.size)
+        return {"count": self.count, "fields": [f[:held].copy() for f in self.fields()]}
+
+    def load_state_dict(self, state):
+        for field, saved in zip(self.fields(), state["fields"]):
+            field[: len(saved)] = saved
+        self.count = state["count"]
+
+
+def env_state(env):
+    """What a MuJoCo env under TimeLimit and RecordEpisodeStatistics needs to go on exactly."""
+    inner, spec = env.unwrapped, mujoco.mjtState.mjSTATE_INTEGRATION
+    physics = np.empty(mujoco.mj_stateSize(inner.model, spec))
+    mujoco.mj_getState(inner.model, inner.data, physics, spec)
+    return {
+        "physics": physics,
+        "elapsed_steps": env.get_wrapper_attr("_elapsed_steps"),
+        "episode": (env.episode_returns, env.episode_lengths),
+        "np_random": inner.np_random.bit_generator.state,
+        "action_space": env.action_space.np_random.bit_generator.state,
+    }
+
+
+def load_env_state(env, state):
+    inner = env.unwrapped
+    mujoco.mj_setState(inner.model, inner.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(inner.model, inner.data)
+    env.set_wrapper_attr("_elapsed_steps", state["elapsed_steps"], force=False)
+    env.episode_returns, env.episode_lengths = state["episode"]
+    inner.np_random.bit_generator.state = state["np_random"]
+    env.action_space.np_random.bit_generator.state = state["action_space"]
 
 
 class SoftQNetwork(nn.Module):
@@ -172,17 +227,74 @@ def main(argv=None):
             run=run_name,
         )
     buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, rng)
+    nets = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target}
+    optimizers = {"q": q_optimizer, "actor": actor_optimizer, **({} if args.no_autotune else {"a": a_optimizer})}
 
-    csv_file = open(run_dir / "curve.csv", "w", newline="")
-    curve = csv.writer(csv_file)
-    curve.writerow(["iteration", "global_step", "episodic_return", "episodes", "litee_bonus", "sps"])
-    writer = SummaryWriter(str(run_dir))
+    if args.checkpoint_every and not hasattr(env.unwrapped, "model"):
+        raise SystemExit(f"--checkpoint-every saves a MuJoCo env's physics; {args.env_id} is not a MuJoCo env")
     recent_returns, window_returns, window_bonus = deque(maxlen=10), [], 0.0
-
-    start_time = time.time()
     obs, _ = env.reset(seed=args.seed)
-    progress = tqdm(total=args.total_timesteps, unit="step", disable=args.no_progress)
-    for global_step in range(1, args.total_timesteps + 1):
+    checkpoint_path = run_dir / "checkpoint.pt"
+    done_steps, trained_seconds = 0, 0.0
+    if args.resume and checkpoint_path.exists():
+        saved = torch.load(checkpoint_path, weights_only=False)
+        if saved["options"] != run_options(args):
+            changed = sorted(k for k in saved["options"] if saved["options"][k] != run_options(args).get(k))
+            raise SystemExit(f"{checkpoint_path} is of another run: it differs in {', '.join(changed)}")
+        for name, net in nets.items():
+            net.load_state_dict(saved["nets"][name])
+        for name, optimizer in optimizers.items():
+            optimizer.load_state_dict(saved["optimizers"][name])
+        if not args.no_autotune:
+            with torch.no_grad():
+                log_alpha.copy_(saved["log_alpha"])
+            alpha = log_alpha.exp().item()
+        buffer.load_state_dict(saved["buffer"])
+        if bonus is not None:
+            bonus.load_state_dict(saved["bonus"])
+        load_env_state(env, saved["env"])
+        obs = saved["obs"]
+        random.setstate(saved["random"])
+        rng.bit_generator.state = saved["numpy"]
+        torch.set_rng_state(saved["torch"])
+        recent_returns.extend(saved["recent_returns"])
+        window_returns, window_bonus = saved["window"]
+        done_steps, trained_seconds = saved["step"], saved["seconds"]
+        with open(run_dir / "curve.csv", "r+") as f:
+            f.truncate(saved["curve_bytes"])  # rows logged after the checkpoint are written again
+
+    def save_checkpoint(step):
+        csv_file.flush()
+        saved = {
+            "options": run_options(args),
+            "step": step,
+            "seconds": time.time() - start_time,
+            "nets": {name: net.state_dict() for name, net in nets.items()},
+            "optimizers": {name: optimizer.state_dict() for name, optimizer in optimizers.items()},
+            "log_alpha": None if args.no_autotune else log_alpha.detach().clone(),
+            "buffer": buffer.state_dict(),
+            "bonus": None if bonus is None else bonus.state_dict(),
+            "env": env_state(env),
+            "obs": obs,
+            "random": random.getstate(),
+            "numpy": rng.bit_generator.state,
+            "torch": torch.get_rng_state(),
+            "recent_returns": list(recent_returns),
+            "window": (window_returns, window_bonus),
+            "curve_bytes": csv_file.tell(),
+        }
+        torch.save(saved, checkpoint_path.with_suffix(".tmp"))
+        os.replace(checkpoint_path.with_suffix(".tmp"), checkpoint_path)  # a stop mid-write keeps the last one
+
+    csv_file = open(run_dir / "curve.csv", "a" if done_steps else "w", newline="")
+    curve = csv.writer(csv_file)
+    if not done_steps:
+        curve.writerow(["iteration", "global_step", "episodic_return", "episodes", "litee_bonus", "sps"])
+    writer = SummaryWriter(str(run_dir), purge_step=done_steps + 1 if done_steps else None)
+
+    start_time = time.time() - trained_seconds  # steps/s count only the time spent training
+    progress = tqdm(total=args.total_timesteps, initial=done_steps, unit="step", disable=args.no_progress)
+    for global_step in range(done_steps + 1, args.total_timesteps + 1):
         if global_step <= args.learning_starts:
             action = env.action_space.sample()
         else:
@@ -261,6 +373,8 @@ def main(argv=None):
             if args.no_progress:
                 print(f"step {global_step}: return {shown}, bonus {mean_bonus:.4f}, {round(sps)} steps/s", flush=True)
             window_returns, window_bonus = [], 0.0
+        if args.checkpoint_every and global_step % args.checkpoint_every == 0 and global_step < args.total_timesteps:
+            save_checkpoint(global_step)
 
     progress.close()
     csv_file.close()
@@ -290,7 +404,7 @@ def main(argv=None):
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"  summary:         {run_dir / 'summary.json'}")
-    return {"buffer": buffer, "bonus": bonus, "recent_returns": list(recent_returns)}
+    return {"buffer": buffer, "bonus": bonus, "recent_returns": list(recent_returns), "nets": nets}
 
 
 if __name__ == "__main__":

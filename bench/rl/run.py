@@ -20,6 +20,11 @@ next to them:
   similar load; each run records its invocation), mean +- 95% CI; then each
   seed's final return.
 
+A run that already finished is skipped (--redo trains it again), so a
+study grows by rerunning its command with more seeds. A task whose example
+checkpoints (swimmer-sac-1m) resumes an unfinished run from its last
+checkpoint, so one run can span several sittings.
+
     python bench/rl/run.py swimmer-ppo --seeds 1 2 3
     python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
 """
@@ -107,6 +112,14 @@ TASKS = {
         "budget": 30_000,
         "variants": MUJOCO_VARIANTS,
     },
+    # The paper's SAC claim (Fig. 5) at its budget. A run takes hours here, so it
+    # checkpoints every 25k steps and a rerun of the same command resumes it.
+    "swimmer-sac-1m": {
+        "script": "sac_continuous.py",
+        "args": ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"],
+        "budget": 1_000_000,
+        "variants": MUJOCO_VARIANTS,
+    },
     # Tasks where plain PPO does not solve the task at the budget (issue 17).
     "doorkey8-1m-ppo": sparse_task("MiniGrid-DoorKey-8x8-v0", 1_000_000),
     "doorkey16-ppo": sparse_task("MiniGrid-DoorKey-16x16-v0", 2_000_000),
@@ -132,6 +145,12 @@ TASKS = {
 BAND_SEEDS = 5
 
 
+def finished(run: Path, budget: int) -> bool:
+    """Whether `run` holds a completed run of `budget` steps."""
+    summary = run / "summary.json"
+    return summary.exists() and json.loads(summary.read_text())["steps"] >= budget
+
+
 def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> tuple[str, int, int]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "invocation").write_text(invocation + "\n")
@@ -148,7 +167,7 @@ def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> 
         str(out),
         "--no-progress",
     ]
-    with open(out / "log.txt", "w") as log:
+    with open(out / "log.txt", "a" if "--resume" in task["args"] else "w") as log:
         code = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT).returncode
     return variant, seed, code
 
@@ -281,6 +300,7 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=None, help="override the task's step budget")
     parser.add_argument("--jobs", type=int, default=2, help="runs at once (one per core)")
     parser.add_argument("--report-only", action="store_true", help="only redraw the report from existing CSVs")
+    parser.add_argument("--redo", action="store_true", help="train again runs that already finished")
     parser.add_argument("--results", type=Path, default=RESULTS, help="where each task's folder goes")
     args = parser.parse_args()
     task = dict(TASKS[args.task])
@@ -293,6 +313,10 @@ def main() -> None:
     if not args.report_only:
         invocation = f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
         jobs = [(v, s) for s in args.seeds for v in args.variants or task["variants"]]
+        done = [(v, s) for v, s in jobs if not args.redo and finished(folder / f"{v}__{s}", task["budget"])]
+        for variant, seed in done:
+            print(f"{args.task} {variant} seed {seed}: already finished (--redo trains it again)", flush=True)
+        jobs = [job for job in jobs if job not in done]
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = [pool.submit(run_one, task, v, s, folder / f"{v}__{s}", invocation) for v, s in jobs]
             for future in futures:

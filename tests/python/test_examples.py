@@ -3,6 +3,7 @@
 import csv
 import importlib.util
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -118,6 +119,38 @@ def test_off_policy_examples_store_the_bonus_in_the_replay_buffer(tmp_path, name
         rows = list(csv.DictReader(f))
     assert [int(r["global_step"]) for r in rows] == [200, 400]
     assert all(float(r["litee_bonus"]) > 0 for r in rows)
+
+
+def test_sac_resumed_from_a_checkpoint_goes_on_as_if_never_stopped(tmp_path):
+    # A checkpoint at step 900 of Swimmer's first 1000-step episode; the resumed run
+    # crosses the episode's time limit, learns and takes bonuses exactly as the whole run did.
+    example = load_example("sac_continuous")
+    common = ["--total-timesteps", "1200", "--learning-starts", "800", "--batch-size", "32", "--log-every", "100"]
+    common += ["--checkpoint-every", "900", "--litee", "ts", "--no-progress"]
+    whole = example.main([*common, "--output", str(tmp_path / "whole")])
+    (tmp_path / "resumed").mkdir()
+    for name in ["checkpoint.pt", "curve.csv"]:  # what a run stopped after step 900 (and logging 1000) leaves
+        shutil.copy(tmp_path / "whole" / name, tmp_path / "resumed" / name)
+    resumed = example.main([*common, "--resume", "--output", str(tmp_path / "resumed")])
+    for expected, actual in zip(whole["buffer"].fields(), resumed["buffer"].fields()):
+        np.testing.assert_array_equal(actual, expected)
+    assert resumed["buffer"].count == 1200 and whole["buffer"].terminated.sum() == 0
+    for name, net in whole["nets"].items():
+        for (key, expected), (_, actual) in zip(net.state_dict().items(), resumed["nets"][name].state_dict().items()):
+            assert torch.equal(actual, expected), (name, key)
+    assert resumed["bonus"].state_dict() == whole["bonus"].state_dict()
+
+    def curve(folder):  # every column but steps/s
+        with open(folder / "curve.csv") as f:
+            return [row[:-1] for row in csv.reader(f)]
+
+    assert curve(tmp_path / "resumed") == curve(tmp_path / "whole") and len(curve(tmp_path / "whole")) == 13
+    summary = json.loads((tmp_path / "resumed" / "summary.json").read_text())
+    assert summary["steps"] == 1200 and summary["episodic_return"] == whole["recent_returns"][-1]
+    with pytest.raises(SystemExit, match="differs in q_lr"):
+        example.main([*common, "--resume", "--q-lr", "0.01", "--output", str(tmp_path / "resumed")])
+    with pytest.raises(SystemExit, match="Pendulum-v1 is not a MuJoCo env"):
+        example.main(["--env-id", "Pendulum-v1", "--checkpoint-every", "10", "--output", str(tmp_path / "p")])
 
 
 @pytest.mark.parametrize("name", ["sac_continuous", "td3_continuous"])
@@ -263,3 +296,8 @@ def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
     assert "±" in cells[4] and cells[5].strip() in {"gain", "loss", "no clear difference"}
     assert cells[6].strip() == cells[7].strip() == "—"
     assert cells[9].strip().endswith("/2)") and "%" in cells[12]
+    # The same command again trains nothing: every run has finished.
+    curve = folder / "off__1" / "curve.csv"
+    before = curve.stat().st_mtime_ns
+    again = subprocess.run(run.args, capture_output=True, text=True, timeout=600, check=True)
+    assert again.stdout.count("already finished") == 4 and curve.stat().st_mtime_ns == before
