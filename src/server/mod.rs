@@ -4,6 +4,8 @@
 //! reply behind the same envelope frames, so REQ and DEALER clients both
 //! work. Requests are applied one at a time, in the order they arrive.
 
+#[cfg(target_os = "linux")]
+pub mod accept_guard;
 pub mod cli;
 
 use std::ffi::OsString;
@@ -13,7 +15,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use tracing::{debug, error, info};
+use tracing::{debug, error, info, warn};
 
 use crate::service::{auth, Service};
 use cli::{Args, LogFormat, LogLevel};
@@ -73,6 +75,7 @@ fn serve(args: &Args) -> Result<(), String> {
             .map_err(|e| format!("cannot handle signal {signal}: {e}"))?;
     }
     let open_files = raise_open_file_limit();
+    let accept_guard = guard_accepts();
     let mut settings = args.settings();
     settings.auth_keys = args.auth_keys(std::env::var(cli::AUTH_KEY_VARIABLE).ok())?;
     cli::check_protected(&args.bind, !settings.auth_keys.is_empty())?;
@@ -110,6 +113,7 @@ fn serve(args: &Args) -> Result<(), String> {
         runs = service.runs().len(),
         max_memory = settings.max_memory,
         open_files,
+        accept_guard,
         signed_requests = !settings.auth_keys.is_empty(),
         "ready"
     );
@@ -117,6 +121,7 @@ fn serve(args: &Args) -> Result<(), String> {
     // A blocking receive with a timeout wakes sooner than zmq_poll, and the
     // timeout keeps the stop flag and the snapshot clock looked at.
     let mut timeout = POLL;
+    let mut turned_away = TurnedAway::default();
     while !stop.load(Ordering::Relaxed) {
         let wait = service
             .until_tick(Instant::now())
@@ -133,6 +138,7 @@ fn serve(args: &Args) -> Result<(), String> {
             Err(e) => return Err(format!("receive failed: {e}")),
         }
         service.tick(Instant::now());
+        turned_away.log(Instant::now());
     }
     info!("stopping: writing snapshots");
     let (saved, failed) = service.save_changed();
@@ -170,6 +176,46 @@ fn raise_open_file_limit() -> u64 {
         }
     }
     limit.rlim_cur
+}
+
+/// Puts the accept guard in place where there is one (Linux); returns
+/// whether it is.
+fn guard_accepts() -> bool {
+    #[cfg(target_os = "linux")]
+    return accept_guard::reserve();
+    #[cfg(not(target_os = "linux"))]
+    return false;
+}
+
+/// Connections turned away for want of a descriptor, logged at most every
+/// [`TurnedAway::EVERY`] so that a flood of them cannot flood the log.
+#[derive(Default)]
+struct TurnedAway {
+    logged: u64,
+    at: Option<Instant>,
+}
+
+impl TurnedAway {
+    const EVERY: Duration = Duration::from_secs(10);
+
+    fn log(&mut self, now: Instant) {
+        #[cfg(target_os = "linux")]
+        let total = accept_guard::turned_away();
+        #[cfg(not(target_os = "linux"))]
+        let total = 0;
+        let due = self
+            .at
+            .is_none_or(|at| now.duration_since(at) >= Self::EVERY);
+        if total > self.logged && due {
+            warn!(
+                connections = total - self.logged,
+                total,
+                "turned away connections: no file descriptor left for them (raise the hard limit, ulimit -Hn)"
+            );
+            self.logged = total;
+            self.at = Some(now);
+        }
+    }
 }
 
 /// Binding an ipc endpoint makes libzmq delete whatever is at its path.

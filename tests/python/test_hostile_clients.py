@@ -11,7 +11,9 @@ import os
 import signal
 import struct
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -282,6 +284,56 @@ def test_many_connections_under_a_low_soft_fd_limit_do_not_take_the_server_down(
         context.term()
         alive(server)
         assert server.logged("open_files=4096")
+
+
+@pytest.mark.parametrize(
+    "transport, program",
+    [("ipc", [str(BINARY)]), ("tcp", [str(BINARY)]), ("ipc", [sys.executable, "-m", "litee", "serve"])],
+    ids=["ipc", "tcp", "ipc-python-serve"],
+)
+def test_connections_past_the_hard_fd_limit_are_turned_away_not_an_abort(tmp_path, transport, program):
+    # At the hard fd limit, accepting an ipc connection tripped libzmq's
+    # assertion and aborted the server; over tcp, libzmq retried the accept
+    # for ever, a core at 100%. Now a connection with no descriptor left for
+    # it is accepted on a reserved one and closed at once: the server lives,
+    # serves the clients it holds, counts the rest, and takes new ones once
+    # descriptors are free again; the same from the Python module's server.
+    endpoint = f"ipc://{tmp_path}/litee.sock" if transport == "ipc" else "tcp://127.0.0.1:*"
+    command = ["prlimit", "--nofile=48:48", *program]
+    with Server("--bind", endpoint, command=command) as server:
+        context = zmq.Context()
+        sockets = []
+        for i in range(120):
+            socket = context.socket(zmq.DEALER)
+            socket.setsockopt(zmq.LINGER, 0)
+            socket.connect(server.address)
+            send_request(socket, encode_request(f"c{i}", 1, "ping"))
+            sockets.append(socket)
+        answered = 0
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            assert server.process.poll() is None, "the server died:\n" + "\n".join(server.log[-5:])
+            for socket in sockets:
+                if socket.poll(0):
+                    assert msgpack.unpackb(socket.recv())["ok"]
+                    answered += 1
+            time.sleep(0.05)
+        assert 0 < answered < 120  # some were served; the rest had no descriptor
+        usage = cpu_seconds(server.process.pid)
+        time.sleep(2)
+        assert cpu_seconds(server.process.pid) - usage < 1.0, "the server spins on connections it cannot take"
+        for socket in sockets:
+            socket.close(0)
+        context.term()
+        time.sleep(0.5)
+        alive(server)
+        assert any("turned away" in line for line in server.log), server.log[-5:]
+
+
+def cpu_seconds(pid):
+    """The user and system CPU time a process has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def test_bulk_fields_are_not_decoded_for_ops_that_do_not_read_them(tmp_path):
