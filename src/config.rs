@@ -54,6 +54,19 @@ pub enum Normalize {
     Std,
 }
 
+/// What a row that meets a matrix holding no rows yet earns: in `episode`
+/// scope the first row of each env's episode, in `run` scope the run's first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FirstRow {
+    /// Its bonus, like any row (Litee).
+    #[default]
+    Bonus,
+    /// No bonus: β = 0, as E3B gives an episode's first state (its b is
+    /// always ‖φ‖²/λ, the largest possible, so it says nothing).
+    Zero,
+}
+
 macro_rules! named_enum {
     ($ty:ident, $field:literal, $($variant:ident => $name:literal),+) => {
         impl $ty {
@@ -92,6 +105,7 @@ named_enum!(Mode, "mode", Ucb => "ucb", Ts => "ts");
 named_enum!(Scope, "scope", Run => "run", Episode => "episode");
 named_enum!(Form, "form", Sqrt => "sqrt", Quadratic => "quadratic");
 named_enum!(Normalize, "normalize", None => "none", Std => "std");
+named_enum!(FirstRow, "first_row", Bonus => "bonus", Zero => "zero");
 
 /// What kind of value a config field holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -100,7 +114,7 @@ pub enum Kind {
     Count,
     /// A float (`ridge`, `alpha`).
     Real,
-    /// One of the field's names (`mode`, `scope`, `form`, `normalize`).
+    /// One of the field's names (`mode`, `scope`, `form`, `normalize`, `first_row`).
     Name,
 }
 
@@ -127,7 +141,7 @@ pub enum Value<'a> {
 }
 
 /// Every config field, in the contract's (and the protocol's) order.
-pub const FIELDS: [(&str, Kind); 8] = [
+pub const FIELDS: [(&str, Kind); 9] = [
     ("dim", Kind::Count),
     ("ridge", Kind::Real),
     ("alpha", Kind::Real),
@@ -136,6 +150,7 @@ pub const FIELDS: [(&str, Kind); 8] = [
     ("form", Kind::Name),
     ("normalize", Kind::Name),
     ("seed", Kind::Count),
+    ("first_row", Kind::Name),
 ];
 
 /// The configuration of one run. [`Config::new`] gives the contract's defaults.
@@ -157,6 +172,11 @@ pub struct Config {
     pub normalize: Normalize,
     /// Seed of the Thompson-sampling streams.
     pub seed: u64,
+    /// What the first row of a fresh matrix earns. Last, so that states
+    /// written before it existed (their config a sequence in version 1)
+    /// read with its default.
+    #[serde(default)]
+    pub first_row: FirstRow,
 }
 
 impl fmt::Display for Config {
@@ -164,7 +184,7 @@ impl fmt::Display for Config {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "dim={} ridge={} alpha={} mode={} scope={} form={} normalize={} seed={}",
+            "dim={} ridge={} alpha={} mode={} scope={} form={} normalize={} seed={} first_row={}",
             self.dim,
             self.ridge,
             self.alpha,
@@ -172,7 +192,8 @@ impl fmt::Display for Config {
             self.scope,
             self.form,
             self.normalize,
-            self.seed
+            self.seed,
+            self.first_row
         )
     }
 }
@@ -189,6 +210,7 @@ impl Config {
             form: Form::Sqrt,
             normalize: Normalize::None,
             seed: 0,
+            first_row: FirstRow::Bonus,
         }
     }
 
@@ -225,6 +247,7 @@ impl Config {
             ("scope", Value::Name(s)) => self.scope = s.parse()?,
             ("form", Value::Name(s)) => self.form = s.parse()?,
             ("normalize", Value::Name(s)) => self.normalize = s.parse()?,
+            ("first_row", Value::Name(s)) => self.first_row = s.parse()?,
             _ => return Err(wrong()),
         }
         Ok(())
@@ -241,6 +264,7 @@ impl Config {
             "scope" => Value::Name(self.scope.as_str()),
             "form" => Value::Name(self.form.as_str()),
             "normalize" => Value::Name(self.normalize.as_str()),
+            "first_row" => Value::Name(self.first_row.as_str()),
             _ => return None,
         })
     }

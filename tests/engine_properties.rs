@@ -1,6 +1,6 @@
 //! Property tests of the engine's contract-level guarantees.
 
-use litee::{At, Config, Engine, Error, Flags, Mode, Normalize, Rollout, Scope};
+use litee::{At, Config, Engine, Error, FirstRow, Flags, Mode, Normalize, Rollout, Scope};
 use proptest::prelude::*;
 
 fn config(dim: usize, ts: bool, episode: bool) -> Config {
@@ -33,12 +33,16 @@ proptest! {
         dim in 1usize..24,
         ts: bool,
         episode: bool,
+        zero_first: bool,
         seed_rows in batch(24, 150),
     ) {
         let (values, ids) = seed_rows;
         let count = values.len() / 24;
         let rows: Vec<f64> = values.chunks(24).flat_map(|r| r[..dim].iter().copied()).collect();
-        let cfg = config(dim, ts, episode);
+        let cfg = Config {
+            first_row: if zero_first { FirstRow::Zero } else { FirstRow::Bonus },
+            ..config(dim, ts, episode)
+        };
         let mut whole = Engine::new(cfg.clone()).unwrap();
         let mut single = Engine::new(cfg).unwrap();
         let all = whole.observe(&rows, Some(&ids)).unwrap();
@@ -58,12 +62,14 @@ proptest! {
         ts: bool,
         episode: bool,
         std: bool,
+        zero_first: bool,
         steps in 1usize..25,
         envs in 1usize..4,
         seed in any::<u64>(),
     ) {
         let cfg = Config {
             normalize: if std { Normalize::Std } else { Normalize::None },
+            first_row: if zero_first { FirstRow::Zero } else { FirstRow::Bonus },
             ..config(dim, ts, episode)
         };
         let mut rng = seed;

@@ -163,6 +163,7 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                     form: None,
                     normalize: None,
                     seed: None,
+                    first_row: None,
                 }),
                 ..request("c2", 1, "open")
             },

@@ -56,6 +56,9 @@ class Bonus:
             - form={form!r}: "sqrt" (Litee) or "quadratic" (E3B's elliptical bonus b).
             - normalize={normalize!r}: "none", or "std" to divide by the running
               std of raw bonuses.
+            - first_row={first_row!r}: what a row meeting a matrix with no rows
+              yet (an episode's first, in "episode" scope) earns: "bonus", or
+              "zero" as in E3B.
             - seed={seed}: seed of the Thompson-sampling draws.
 
     Invalid input raises `litee.LiteeError` (a ValueError) and changes nothing;

@@ -23,15 +23,40 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # Sparse rewards, on-policy (PPO on MiniGrid). Thompson draws are zero-mean,
     # so on average they do not pay the agent to wander instead of reaching
     # the goal, and in run scope their size shrinks as the covariance fills.
-    "sparse": {"ridge": 1.0, "alpha": 0.005, "mode": "ts", "scope": "run", "form": "sqrt", "normalize": "none"},
+    "sparse": {
+        "ridge": 1.0,
+        "alpha": 0.005,
+        "mode": "ts",
+        "scope": "run",
+        "form": "sqrt",
+        "normalize": "none",
+        "first_row": "bonus",
+    },
     # Dense rewards (MuJoCo, PPO or SAC): a small optimistic bonus that shrinks
     # as the covariance fills. The paper's alpha of 0.1 did worse with SAC.
-    "dense": {"ridge": 1.0, "alpha": 0.02, "mode": "ucb", "scope": "run", "form": "sqrt", "normalize": "none"},
+    "dense": {
+        "ridge": 1.0,
+        "alpha": 0.02,
+        "mode": "ucb",
+        "scope": "run",
+        "form": "sqrt",
+        "normalize": "none",
+        "first_row": "bonus",
+    },
     # E3B, as its official code runs it on MiniHack: one matrix per episode and
-    # env, the quadratic form without a root, ridge 0.1, the intrinsic reward
-    # divided by its running std, coefficient 1. Its bonus is meant for an
-    # embedding of its own (litee.torch.InverseDynamicsEncoder), not the critic's.
-    "e3b": {"ridge": 0.1, "alpha": 1.0, "mode": "ucb", "scope": "episode", "form": "quadratic", "normalize": "std"},
+    # env, the quadratic form without a root, ridge 0.1, no bonus for an
+    # episode's first state, the intrinsic reward divided by its running std,
+    # coefficient 1. Its bonus is meant for an embedding of its own
+    # (litee.torch.InverseDynamicsEncoder), not the critic's.
+    "e3b": {
+        "ridge": 0.1,
+        "alpha": 1.0,
+        "mode": "ucb",
+        "scope": "episode",
+        "form": "quadratic",
+        "normalize": "std",
+        "first_row": "zero",
+    },
 }
 
 NAMES = tuple(_PRESETS)
@@ -70,8 +95,8 @@ def add_arguments(parser: argparse.ArgumentParser, preset: str) -> None:
     """Adds the `--litee*` options of the examples to `parser`, defaulting to the preset `preset`.
 
     `--litee-preset` picks the preset; `--litee` (off, ucb, ts), `--litee-alpha`,
-    `--litee-ridge`, `--litee-scope`, `--litee-form` and `--litee-normalize`
-    replace its settings one by one; `--litee-backend` is "embedded" or a
+    `--litee-ridge`, `--litee-scope`, `--litee-form`, `--litee-normalize` and
+    `--litee-first-row` replace its settings one by one; `--litee-backend` is "embedded" or a
     litee-server address. `from_arguments` turns the parsed options into
     Bonus settings.
     """
@@ -84,6 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser, preset: str) -> None:
     group.add_argument("--litee-scope", choices=["run", "episode"], default=None, help="one A per run, or per episode")
     group.add_argument("--litee-form", choices=["sqrt", "quadratic"], default=None, help="bonus from sqrt(b) or b")
     group.add_argument("--litee-normalize", choices=["none", "std"], default=None, help="divide by the bonuses' std")
+    group.add_argument(
+        "--litee-first-row", choices=["bonus", "zero"], default=None, help="what an episode's first row earns"
+    )
     group.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address')
 
 
@@ -99,4 +127,5 @@ def from_arguments(args: argparse.Namespace) -> dict[str, Any] | None:
         scope=args.litee_scope,
         form=args.litee_form,
         normalize=args.litee_normalize,
+        first_row=args.litee_first_row,
     )

@@ -22,7 +22,7 @@ pub use moments::RunningMoments;
 pub use rollout::{sides as rollout_sides, Flags, FlagsBuf, Rollout};
 pub use stream::NormalStream;
 
-use crate::config::{Config, Form, Mode, Normalize, Scope};
+use crate::config::{Config, FirstRow, Form, Mode, Normalize, Scope};
 use crate::error::{At, Error, Result};
 
 /// Bytes a run holds besides its matrices (config, moments, streams), rounded up.
@@ -151,6 +151,7 @@ impl Engine {
     fn apply(&mut self, rows: &[f64], env_ids: Option<&[u64]>, calls: &[usize]) -> Bonuses {
         let (dim, ridge) = (self.config.dim, self.config.ridge);
         let count = rows.len() / dim;
+        let fresh = self.fresh_rows(count, env_ids, true);
         let variance = match &mut self.matrices {
             Matrices::Run(cov) => {
                 let mut variance = Vec::with_capacity(count);
@@ -168,7 +169,7 @@ impl Engine {
                 })
             }
         };
-        let bonus = self.raw_bonuses(&variance, Stream::Observe);
+        let bonus = self.raw_bonuses(&variance, Stream::Observe, &fresh);
         let mut start = 0;
         for &size in calls {
             self.moments.update(&bonus[start..start + size]);
@@ -190,6 +191,7 @@ impl Engine {
     pub fn query(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
         self.check_batch(rows, env_ids)?;
         let (dim, ridge) = (self.config.dim, self.config.ridge);
+        let fresh = self.fresh_rows(rows.len() / dim, env_ids, false);
         let variance = match &self.matrices {
             Matrices::Run(cov) => cov.variances(rows),
             Matrices::Episode(envs) => by_env(
@@ -202,7 +204,7 @@ impl Engine {
                 },
             ),
         };
-        let bonus = self.raw_bonuses(&variance, Stream::Query);
+        let bonus = self.raw_bonuses(&variance, Stream::Query, &fresh);
         let reward = self.rewards(&bonus);
         Ok(Bonuses {
             variance,
@@ -364,7 +366,44 @@ impl Engine {
         }
     }
 
-    fn raw_bonuses(&mut self, variance: &[f64], stream: Stream) -> Vec<f64> {
+    /// Which of `count` rows meet a matrix that holds no rows yet (§2):
+    /// observed in order, only each fresh matrix's first row does; queried,
+    /// each row on its own, every row of one does.
+    fn fresh_rows(&self, count: usize, env_ids: Option<&[u64]>, in_order: bool) -> Vec<bool> {
+        let mut fresh = vec![false; count];
+        if count == 0 {
+            return fresh;
+        }
+        match &self.matrices {
+            Matrices::Run(_) if self.rows == 0 => {
+                let marked = if in_order { 1 } else { count };
+                fresh[..marked].fill(true);
+            }
+            Matrices::Run(_) => {}
+            Matrices::Episode(envs) => {
+                let mut seen = std::collections::BTreeSet::new();
+                for (row, id) in env_ids.unwrap_or_default().iter().enumerate() {
+                    let first = seen.insert(*id) || !in_order;
+                    fresh[row] = first && !envs.contains_key(id);
+                }
+            }
+        }
+        fresh
+    }
+
+    /// Raw bonuses of `variance`; with `first_row` `zero`, 0 for the rows
+    /// `fresh` marks (their Thompson draws are still taken).
+    fn raw_bonuses(&mut self, variance: &[f64], stream: Stream, fresh: &[bool]) -> Vec<f64> {
+        let mut bonus = self.widths_or_draws(variance, stream);
+        if self.config.first_row == FirstRow::Zero {
+            for (b, _) in bonus.iter_mut().zip(fresh).filter(|(_, &f)| f) {
+                *b = 0.0;
+            }
+        }
+        bonus
+    }
+
+    fn widths_or_draws(&mut self, variance: &[f64], stream: Stream) -> Vec<f64> {
         let width = |b: f64| match self.config.form {
             Form::Sqrt => b.sqrt(),
             Form::Quadratic => b,

@@ -202,6 +202,9 @@ pub struct WireConfig {
     /// Seed of the Thompson streams.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// `bonus` or `zero`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_row: Option<String>,
 }
 
 impl WireConfig {
@@ -222,6 +225,7 @@ impl WireConfig {
             form: parse_or(&self.form, defaults.form)?,
             normalize: parse_or(&self.normalize, defaults.normalize)?,
             seed: self.seed.unwrap_or(defaults.seed),
+            first_row: parse_or(&self.first_row, defaults.first_row)?,
         })
     }
 
@@ -236,6 +240,7 @@ impl WireConfig {
             form: Some(config.form.as_str().into()),
             normalize: Some(config.normalize.as_str().into()),
             seed: Some(config.seed),
+            first_row: Some(config.first_row.as_str().into()),
         }
     }
 }

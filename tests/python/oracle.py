@@ -11,17 +11,30 @@ import numpy as np
 
 
 class Oracle:
-    def __init__(self, dim, ridge=1.0, alpha=0.1, mode="ucb", scope="run", form="sqrt", normalize="none"):
+    def __init__(
+        self, dim, ridge=1.0, alpha=0.1, mode="ucb", scope="run", form="sqrt", normalize="none", first_row="bonus"
+    ):
         self.dim, self.ridge, self.alpha = dim, ridge, alpha
         self.mode, self.scope, self.form, self.normalize = mode, scope, form, normalize
+        self.first_row = first_row
         self.matrices: dict[int, np.ndarray] = {}
         self.mean, self.var, self.count = 0.0, 1.0, 1e-4
 
+    def _key(self, env_id):
+        return 0 if self.scope == "run" else int(env_id)
+
     def _matrix(self, env_id):
-        key = 0 if self.scope == "run" else int(env_id)
+        key = self._key(env_id)
         if key not in self.matrices:
             self.matrices[key] = self.ridge * np.eye(self.dim)
         return self.matrices[key]
+
+    def _first_rows_unpaid(self, beta, fresh):
+        """With first_row "zero", no bonus for rows that met a matrix holding no rows."""
+        beta = np.array(beta, dtype=np.float64)
+        if self.first_row == "zero":
+            beta[fresh] = 0.0
+        return beta
 
     def variance(self, a, phi):
         c = np.linalg.cholesky(a)
@@ -43,12 +56,13 @@ class Oracle:
     def observe(self, rows, env_ids=None, draws=None):
         rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
         ids = np.zeros(len(rows), dtype=int) if env_ids is None else np.asarray(env_ids)
-        b = np.empty(len(rows))
+        b, fresh = np.empty(len(rows)), np.zeros(len(rows), bool)
         for i, (phi, env_id) in enumerate(zip(rows, ids)):
+            fresh[i] = self._key(env_id) not in self.matrices
             a = self._matrix(env_id)
             b[i] = self.variance(a, phi)
             a += np.outer(phi, phi)
-        beta = self._raw(b, draws)
+        beta = self._first_rows_unpaid(self._raw(b, draws), fresh)
         batch_mean, batch_var, n = beta.mean(), beta.var(), len(beta)
         delta = batch_mean - self.mean
         total = self.count + n
@@ -61,12 +75,12 @@ class Oracle:
     def query(self, rows, env_ids=None, draws=None):
         rows = np.atleast_2d(np.asarray(rows, dtype=np.float64))
         ids = np.zeros(len(rows), dtype=int) if env_ids is None else np.asarray(env_ids)
-        b = np.empty(len(rows))
+        b, fresh = np.empty(len(rows)), np.zeros(len(rows), bool)
         for i, (phi, env_id) in enumerate(zip(rows, ids)):
-            key = 0 if self.scope == "run" else int(env_id)
-            a = self.matrices.get(key, self.ridge * np.eye(self.dim))
+            fresh[i] = self._key(env_id) not in self.matrices
+            a = self.matrices.get(self._key(env_id), self.ridge * np.eye(self.dim))
             b[i] = self.variance(a, phi)
-        beta = self._raw(b, draws)
+        beta = self._first_rows_unpaid(self._raw(b, draws), fresh)
         return b, beta, self.alpha * self._scaled(beta)
 
     def end_episodes(self, env_ids):

@@ -2,9 +2,9 @@
 
 The reference is E3B's own per-step computation (facebookresearch/e3b,
 `e3b_minihack/src/utils.py`, `act`), replayed here on recorded embeddings:
-per actor, C^-1 starts as I / ridge; each step u = C^-1 h, the bonus is
-b = h . u, then C^-1 -= u u^T / (1 + b) (Sherman-Morrison); at an episode's
-end C^-1 is I / ridge again.
+per actor, C^-1 starts as I / ridge; each step u = C^-1 h, b = h . u, then
+C^-1 -= u u^T / (1 + b) (Sherman-Morrison); the bonus is b, except 0 on the
+episode's first step; at an episode's end C^-1 is I / ridge again.
 """
 
 import contextlib
@@ -29,19 +29,21 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def e3b_bonuses(embeddings, episode_ends, ridge):
-    """E3B's elliptical bonus of each row of a (steps, envs, d) rollout, per env, by Sherman-Morrison."""
+    """E3B's b and bonus of each row of a (steps, envs, d) rollout, per env, by Sherman-Morrison."""
     steps, envs, dim = embeddings.shape
-    bonuses = np.empty((steps, envs))
+    variances, bonuses = np.empty((steps, envs)), np.empty((steps, envs))
     for env in range(envs):
-        cov_inverse = np.eye(dim) / ridge
+        cov_inverse, step = np.eye(dim) / ridge, 0
         for t in range(steps):
             h = embeddings[t, env]
             u = cov_inverse @ h
-            bonuses[t, env] = h @ u
-            cov_inverse -= np.outer(u, u) / (1.0 + bonuses[t, env])
+            variances[t, env] = b = h @ u
+            cov_inverse -= np.outer(u, u) / (1.0 + b)
+            bonuses[t, env] = 0.0 if step == 0 else b
+            step += 1
             if episode_ends[t, env]:
-                cov_inverse = np.eye(dim) / ridge
-    return bonuses
+                cov_inverse, step = np.eye(dim) / ridge, 0
+    return variances, bonuses
 
 
 def minigrid_rollout(steps=96, envs=4, seed=0):
@@ -95,14 +97,14 @@ def recorded():
 def test_the_e3b_preset_gives_e3bs_own_bonus(recorded, backend, tmp_path):
     embeddings, ends = recorded
     settings = litee.presets.e3b()
-    expected = e3b_bonuses(embeddings, ends, settings["ridge"])
+    variances, bonuses = e3b_bonuses(embeddings, ends, settings["ridge"])
     address = f"ipc://{tmp_path}/e3b.sock"
     with Server("--bind", address) if backend == "server" else contextlib.nullcontext():
         where = {} if backend == "embedded" else {"backend": address, "run": "e3b"}
         with litee.Bonus(dim=embeddings.shape[-1], **settings, **where) as bonus:
             out = bonus.observe_rollout(embeddings, episode_ends=ends)
-    np.testing.assert_allclose(out.variance, expected, rtol=1e-9)
-    np.testing.assert_array_equal(out.bonus, out.variance)  # quadratic form, UCB: the bonus is b itself
+    np.testing.assert_allclose(out.variance, variances, rtol=1e-9)
+    np.testing.assert_allclose(out.bonus, bonuses, rtol=1e-9)  # b itself, but 0 on an episode's first step
     # The reward divides by the running std of raw bonuses, merged once per step.
     oracle = Oracle(embeddings.shape[-1], **settings)
     for t in range(len(embeddings)):
@@ -115,10 +117,14 @@ def test_e3b_forgets_each_episode_and_each_env_keeps_its_own_matrix(recorded):
     embeddings, ends = recorded
     bonus = litee.Bonus(dim=embeddings.shape[-1], **litee.presets.e3b())
     out = bonus.observe_rollout(embeddings, episode_ends=ends)
-    # The first transition of every episode meets ridge * I: its bonus is |h|^2 / ridge.
+    # The first transition of every episode meets ridge * I: its b is |h|^2 / ridge, and
+    # it earns nothing (first_row "zero"); every other earns its b.
     starts = np.vstack([np.ones((1, ends.shape[1]), bool), ends[:-1]])
     first = (embeddings**2).sum(-1)[starts] / 0.1
     np.testing.assert_allclose(out.variance[starts], first, rtol=1e-12)
+    assert np.all(out.bonus[starts] == 0) and np.all(out.bonus[~starts] == out.variance[~starts])
+    paid = litee.Bonus(dim=embeddings.shape[-1], **litee.presets.e3b(first_row="bonus"))
+    np.testing.assert_array_equal(paid.observe_rollout(embeddings, episode_ends=ends).bonus, out.variance)
     # In run scope the same rows would share one matrix and never forget it.
     shared = litee.Bonus(dim=embeddings.shape[-1], **litee.presets.e3b(scope="run")).observe_rollout(embeddings)
     assert np.all(shared.variance[1:] < out.variance[1:] + 1e-12) and shared.variance.sum() < out.variance.sum() / 2

@@ -24,10 +24,11 @@ def assert_close(got, want, rtol=1e-9):
 @pytest.mark.parametrize("form", ["sqrt", "quadratic"])
 @pytest.mark.parametrize("normalize", ["none", "std"])
 @pytest.mark.parametrize("mode", ["ucb", "ts"])
-def test_observe_matches_the_oracle(scope, form, normalize, mode):
+@pytest.mark.parametrize("first_row", ["bonus", "zero"])
+def test_observe_matches_the_oracle(scope, form, normalize, mode, first_row):
     rng = np.random.default_rng(0)
     d, envs = 6, 3
-    config = dict(ridge=0.3, alpha=0.7, mode=mode, scope=scope, form=form, normalize=normalize)
+    config = dict(ridge=0.3, alpha=0.7, mode=mode, scope=scope, form=form, normalize=normalize, first_row=first_row)
     bonus = litee.Bonus(d, seed=5, **config)
     oracle = Oracle(d, **config)
     for step, batch in enumerate([1, 5, 64, 3, 130, 2, 70]):
@@ -176,6 +177,29 @@ def test_episode_scope_requires_env_ids():
         bonus.observe(np.ones((1, 2)))
 
 
+def test_first_row_zero_pays_nothing_for_a_fresh_matrix_and_still_draws():
+    # E3B's rule: the first row of a matrix that holds no rows (each env's
+    # episode in episode scope, the run's first row in run scope) earns 0;
+    # its b is reported and it updates the matrix; Thompson draws go on as before.
+    rng = np.random.default_rng(4)
+    rows, ids = rng.normal(size=(12, 5)), np.array([0, 1, 0, 2, 1, 0, 2, 2, 1, 0, 1, 2])
+    for scope in ["run", "episode"]:
+        where = ids if scope == "episode" else None
+        paid, unpaid = (litee.Bonus(5, mode="ts", scope=scope, seed=3, first_row=f) for f in ["bonus", "zero"])
+        first, second = paid.observe(rows, where), unpaid.observe(rows, where)
+        fresh = np.isin(np.arange(12), [0, 1, 3]) if scope == "episode" else np.arange(12) == 0
+        assert np.all(second.bonus[fresh] == 0) and np.all(first.bonus[fresh] != 0)
+        np.testing.assert_array_equal(second.bonus[~fresh], first.bonus[~fresh])
+        np.testing.assert_array_equal(second.variance, first.variance)
+        if scope == "episode":  # an ended episode's next row is fresh again; a new env's query is too
+            paid.end_episodes([1])
+            unpaid.end_episodes([1])
+            again = unpaid.observe(rows[:2], [1, 1]).bonus
+            assert again[0] == 0 and again[1] != 0 and paid.observe(rows[:2], [1, 1]).bonus[0] != 0
+            assert np.all(unpaid.query(rows[:3], [7, 7, 0]).bonus[:2] == 0)
+    assert litee.Bonus(3).config["first_row"] == "bonus"
+
+
 @pytest.mark.parametrize(
     "config,message",
     [
@@ -188,6 +212,7 @@ def test_episode_scope_requires_env_ids():
         (dict(dim=3, scope="global"), "scope must be one of run, episode"),
         (dict(dim=3, form="cubic"), "form must be one of sqrt, quadratic"),
         (dict(dim=3, normalize="minmax"), "normalize must be one of none, std"),
+        (dict(dim=3, first_row="half"), 'first_row must be one of bonus, zero, got "half"'),
     ],
 )
 def test_bad_configs_are_rejected(config, message):

@@ -76,6 +76,9 @@ def test_command_line_options_pick_a_preset_and_override_it():
         litee.presets.dense(mode="ts", alpha=0.2, normalize="std")
     )
     assert parse("dense", ["--litee", "off"]) is None
+    assert parse("sparse", ["--litee-preset", "e3b", "--litee-first-row", "bonus"]) == litee.presets.e3b(
+        first_row="bonus"
+    )
     with pytest.raises(SystemExit):
         parse("dense", ["--litee-preset", "nope"])
     with pytest.raises(ValueError, match="unknown litee preset"):
