@@ -96,6 +96,8 @@ TASKS = {
         "budget": 500_000,
         "variants": {
             **SPARSE_VARIANTS,
+            # E3B before litee had first_row: an episode's first step paid (pilot).
+            "e3b-first-paid": ["--litee-preset", "e3b", "--litee-first-row", "bonus", "--litee-encoder"],
             "ucb-run": ["--litee", "ucb", "--litee-alpha", "0.005"],
             "ucb-episode-std-0.001": EPISODE_STD + ["--litee-alpha", "0.001"],
             "ucb-episode-std-0.005": EPISODE_STD + ["--litee-alpha", "0.005"],
