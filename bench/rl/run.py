@@ -148,9 +148,10 @@ BAND_SEEDS = 5
 
 
 def finished(run: Path, budget: int) -> bool:
-    """Whether `run` holds a completed run of `budget` steps."""
+    """Whether `run` holds a completed run of `budget` steps (the PPO examples stop at their
+    last whole rollout: 499,712 of 500,000 steps at 1,024 a rollout)."""
     summary = run / "summary.json"
-    return summary.exists() and json.loads(summary.read_text())["steps"] >= budget
+    return summary.exists() and json.loads(summary.read_text())["steps"] >= budget - budget // 100
 
 
 def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> tuple[str, int, int]:
