@@ -151,7 +151,7 @@ impl Engine {
     fn apply(&mut self, rows: &[f64], env_ids: Option<&[u64]>, calls: &[usize]) -> Bonuses {
         let (dim, ridge) = (self.config.dim, self.config.ridge);
         let count = rows.len() / dim;
-        let fresh = self.fresh_rows(count, env_ids, true);
+        let unpaid = self.unpaid_rows(count, env_ids, true);
         let variance = match &mut self.matrices {
             Matrices::Run(cov) => {
                 let mut variance = Vec::with_capacity(count);
@@ -169,7 +169,7 @@ impl Engine {
                 })
             }
         };
-        let bonus = self.raw_bonuses(&variance, Stream::Observe, &fresh);
+        let bonus = self.raw_bonuses(&variance, Stream::Observe, &unpaid);
         let mut start = 0;
         for &size in calls {
             self.moments.update(&bonus[start..start + size]);
@@ -191,7 +191,7 @@ impl Engine {
     pub fn query(&mut self, rows: &[f64], env_ids: Option<&[u64]>) -> Result<Bonuses> {
         self.check_batch(rows, env_ids)?;
         let (dim, ridge) = (self.config.dim, self.config.ridge);
-        let fresh = self.fresh_rows(rows.len() / dim, env_ids, false);
+        let unpaid = self.unpaid_rows(rows.len() / dim, env_ids, false);
         let variance = match &self.matrices {
             Matrices::Run(cov) => cov.variances(rows),
             Matrices::Episode(envs) => by_env(
@@ -204,7 +204,7 @@ impl Engine {
                 },
             ),
         };
-        let bonus = self.raw_bonuses(&variance, Stream::Query, &fresh);
+        let bonus = self.raw_bonuses(&variance, Stream::Query, &unpaid);
         let reward = self.rewards(&bonus);
         Ok(Bonuses {
             variance,
@@ -366,39 +366,38 @@ impl Engine {
         }
     }
 
-    /// Which of `count` rows meet a matrix that holds no rows yet (§2):
-    /// observed in order, only each fresh matrix's first row does; queried,
-    /// each row on its own, every row of one does.
-    fn fresh_rows(&self, count: usize, env_ids: Option<&[u64]>, in_order: bool) -> Vec<bool> {
-        let mut fresh = vec![false; count];
-        if count == 0 {
-            return fresh;
+    /// With `first_row` `zero`, which of `count` rows get no bonus (§2):
+    /// those that meet a matrix holding no rows yet. Observed in order, only
+    /// each fresh matrix's first row does; queried, each row on its own,
+    /// every row of one does. Empty with `first_row` `bonus`.
+    fn unpaid_rows(&self, count: usize, env_ids: Option<&[u64]>, in_order: bool) -> Vec<bool> {
+        if self.config.first_row == FirstRow::Bonus || count == 0 {
+            return Vec::new();
         }
+        let mut unpaid = vec![false; count];
         match &self.matrices {
             Matrices::Run(_) if self.rows == 0 => {
                 let marked = if in_order { 1 } else { count };
-                fresh[..marked].fill(true);
+                unpaid[..marked].fill(true);
             }
             Matrices::Run(_) => {}
             Matrices::Episode(envs) => {
                 let mut seen = std::collections::BTreeSet::new();
                 for (row, id) in env_ids.unwrap_or_default().iter().enumerate() {
                     let first = seen.insert(*id) || !in_order;
-                    fresh[row] = first && !envs.contains_key(id);
+                    unpaid[row] = first && !envs.contains_key(id);
                 }
             }
         }
-        fresh
+        unpaid
     }
 
-    /// Raw bonuses of `variance`; with `first_row` `zero`, 0 for the rows
-    /// `fresh` marks (their Thompson draws are still taken).
-    fn raw_bonuses(&mut self, variance: &[f64], stream: Stream, fresh: &[bool]) -> Vec<f64> {
+    /// Raw bonuses of `variance`, 0 for the rows `unpaid` marks (their
+    /// Thompson draws are still taken).
+    fn raw_bonuses(&mut self, variance: &[f64], stream: Stream, unpaid: &[bool]) -> Vec<f64> {
         let mut bonus = self.widths_or_draws(variance, stream);
-        if self.config.first_row == FirstRow::Zero {
-            for (b, _) in bonus.iter_mut().zip(fresh).filter(|(_, &f)| f) {
-                *b = 0.0;
-            }
+        for (b, _) in bonus.iter_mut().zip(unpaid).filter(|(_, &u)| u) {
+            *b = 0.0;
         }
         bonus
     }
