@@ -237,9 +237,9 @@ def main(argv=None):
     checkpoint_path = run_dir / "checkpoint.pt"
     done_steps, trained_seconds = 0, 0.0
     if args.resume and checkpoint_path.exists():
-        saved = torch.load(checkpoint_path, weights_only=False)
-        if saved["options"] != run_options(args):
-            changed = sorted(k for k in saved["options"] if saved["options"][k] != run_options(args).get(k))
+        saved, options = torch.load(checkpoint_path, weights_only=False), run_options(args)
+        if saved["options"] != options:
+            changed = sorted(k for k in saved["options"] if saved["options"][k] != options.get(k))
             raise SystemExit(f"{checkpoint_path} is of another run: it differs in {', '.join(changed)}")
         for name, net in nets.items():
             net.load_state_dict(saved["nets"][name])
