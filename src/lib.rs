@@ -8,8 +8,8 @@
 //! Layers, bottom up:
 //! - [`engine`]: the pure engine (math and state, no I/O);
 //! - [`state`]: versioned bytes of a run's whole state;
-//! - [`runs`]: named runs under a host's limits, and [`snapshot`]: their
-//!   files, written atomically;
+//! - [`runs`]: named runs under a host's limits, [`snapshot`]: their
+//!   files, written atomically, and [`journal`]: their changes since;
 //! - [`service`] (feature `service`, part of `server`, on by default): the request/reply
 //!   vocabulary of the sidecar and the handler that keeps runs, retries and
 //!   snapshots;
@@ -28,6 +28,7 @@
 pub mod config;
 pub mod engine;
 pub mod error;
+pub mod journal;
 pub mod runs;
 #[cfg(feature = "server")]
 pub mod server;

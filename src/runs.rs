@@ -6,15 +6,13 @@
 //! registry keeps the run's [`Book`]: what its snapshots need to know.
 
 use std::collections::BTreeMap;
-use std::io;
-use std::path::Path;
 
 use thiserror::Error;
 
 use crate::config::{Config, MAX_DIM};
 use crate::engine::Engine;
 use crate::error::{quoted, Error};
-use crate::snapshot::{self, valid_run_name};
+use crate::snapshot::valid_run_name;
 
 /// Limits a host puts on the runs it keeps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -104,21 +102,28 @@ pub struct Book {
     pub rows_at_snapshot: u64,
     /// Batches this process observed into it.
     pub batches: u64,
+    /// The index of its last journal record: its changes are numbered so a
+    /// snapshot can say which of them it holds.
+    pub journaled: u64,
 }
 
 impl Book {
-    /// The book of a run just read back from its snapshot.
-    pub fn restored(engine: &Engine) -> Self {
+    /// The book of a run just read back from its snapshot, which holds its
+    /// journal up to record `journaled`.
+    pub fn restored(engine: &Engine, journaled: u64) -> Self {
         Book {
             rows_at_snapshot: engine.stats().rows,
+            journaled,
             ..Book::default()
         }
     }
 
-    /// The book of a run not yet snapshotted.
-    pub fn unsaved() -> Self {
+    /// The book of a run not yet snapshotted, whose changes are numbered on
+    /// from `journaled` (those of the run it replaces, if any).
+    pub fn unsaved(journaled: u64) -> Self {
         Book {
             dirty: true,
+            journaled,
             ..Book::default()
         }
     }
@@ -168,7 +173,7 @@ impl Runs {
             name.to_string(),
             Run {
                 engine,
-                book: Book::unsaved(),
+                book: Book::unsaved(0),
             },
         );
         Ok(Opened::Created)
@@ -240,6 +245,13 @@ impl Runs {
         self.run(name).map(|run| &run.book)
     }
 
+    /// Numbers the next journal record of run `name`.
+    pub fn next_record(&mut self, name: &str) -> Result<u64, RunError> {
+        let book = &mut self.run_mut(name)?.book;
+        book.journaled += 1;
+        Ok(book.journaled)
+    }
+
     /// Counts a batch observed into run `name`.
     pub fn count_batch(&mut self, name: &str) -> Result<(), RunError> {
         self.run_mut(name)?.book.batches += 1;
@@ -284,14 +296,6 @@ impl Runs {
     /// Whether no run is held.
     pub fn is_empty(&self) -> bool {
         self.runs.is_empty()
-    }
-
-    /// Snapshots every run into `dir` (see [`snapshot::write`]).
-    pub fn save_all(&self, dir: &Path) -> io::Result<usize> {
-        for (name, run) in &self.runs {
-            snapshot::write(dir, name, &run.engine)?;
-        }
-        Ok(self.runs.len())
     }
 }
 
@@ -370,15 +374,18 @@ mod tests {
                 .unwrap()
                 .observe(&[0.5, 1.0, -2.0], None)
                 .unwrap();
+            assert_eq!(runs.next_record(name), Ok(1));
+            let engine = runs.get(name).unwrap();
+            crate::snapshot::write(&dir, name, 1, engine).unwrap();
         }
-        assert_eq!(runs.save_all(&dir).unwrap(), 2);
         let mut back = Runs::default();
-        for (name, engine) in snapshot::restore(&dir).unwrap().runs {
-            let book = Book::restored(&engine);
-            back.insert(&name, engine, book).unwrap();
+        for saved in crate::snapshot::restore(&dir).unwrap().runs {
+            let book = Book::restored(&saved.engine, saved.journaled);
+            back.insert(&saved.name, saved.engine, book).unwrap();
         }
         assert_eq!(back.names().collect::<Vec<_>>(), ["x", "y"]);
         assert_eq!(back.get("x").unwrap(), runs.get("x").unwrap());
+        assert_eq!(back.book("y").unwrap().journaled, 1);
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

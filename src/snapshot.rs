@@ -1,8 +1,10 @@
 //! Snapshot files: one run's name and state, written atomically.
 //!
 //! Layout: a frame (magic `LTRUN\0`, version, CRC-32; see
-//! `state.rs`) around the run name's length (`u16`) and UTF-8 bytes, then the
-//! engine's exported state (which carries its own version and checksum). A file is written to a temporary
+//! `state.rs`) around the run name's length (`u16`) and UTF-8 bytes, the
+//! index of the last journal record the snapshot holds (`u64`, version 2;
+//! version 1 files hold none), then the engine's exported state (which
+//! carries its own version and checksum). A file is written to a temporary
 //! name, synced, and renamed over the old one, so a crash leaves either the
 //! old snapshot or the new one, never a torn file under the real name.
 
@@ -15,14 +17,14 @@ use crate::engine::Engine;
 use crate::state::Frame;
 
 /// The snapshot file format this build writes and reads.
-pub const SNAPSHOT_VERSION: u16 = 1;
+pub const SNAPSHOT_VERSION: u16 = 2;
 /// The extension of snapshot files.
 pub const EXTENSION: &str = "litee";
 
 const SNAPSHOT: Frame = Frame {
     magic: b"LTRUN\0",
     version: SNAPSHOT_VERSION,
-    oldest: SNAPSHOT_VERSION,
+    oldest: 1,
     what: "a litee snapshot",
     kind: "snapshot",
 };
@@ -42,19 +44,31 @@ pub fn path_of(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("{name}.{EXTENSION}"))
 }
 
-/// Encodes a run's snapshot.
-pub fn encode(name: &str, engine: &Engine) -> io::Result<Vec<u8>> {
+/// A run as a snapshot holds it.
+#[derive(Debug, PartialEq)]
+pub struct Saved {
+    /// The run's name.
+    pub name: String,
+    /// The index of the last journal record its state holds (0: none).
+    pub journaled: u64,
+    /// Its state.
+    pub engine: Engine,
+}
+
+/// Encodes run `name`'s snapshot, holding its journal up to record `journaled`.
+pub fn encode(name: &str, journaled: u64, engine: &Engine) -> io::Result<Vec<u8>> {
     let state = engine.export().map_err(io::Error::other)?;
-    let mut rest = Vec::with_capacity(2 + name.len() + state.len());
+    let mut rest = Vec::with_capacity(2 + name.len() + 8 + state.len());
     rest.extend_from_slice(&(name.len() as u16).to_le_bytes());
     rest.extend_from_slice(name.as_bytes());
+    rest.extend_from_slice(&journaled.to_le_bytes());
     rest.extend_from_slice(&state);
     Ok(SNAPSHOT.encode(&rest))
 }
 
-/// Decodes a snapshot into its run name and engine, or says what is wrong.
-pub fn decode(bytes: &[u8]) -> Result<(String, Engine), String> {
-    let (_, rest) = SNAPSHOT.decode(bytes)?;
+/// Decodes a snapshot, or says what is wrong.
+pub fn decode(bytes: &[u8]) -> Result<Saved, String> {
+    let (version, rest) = SNAPSHOT.decode(bytes)?;
     let name_len = match rest {
         [a, b, ..] => usize::from(u16::from_le_bytes([*a, *b])),
         _ => return Err("truncated run name".into()),
@@ -64,8 +78,19 @@ pub fn decode(bytes: &[u8]) -> Result<(String, Engine), String> {
         .and_then(|n| std::str::from_utf8(n).ok())
         .filter(|n| valid_run_name(n))
         .ok_or("invalid run name")?;
-    let engine = Engine::import(&rest[2 + name_len..]).map_err(|e| e.to_string())?;
-    Ok((name.to_string(), engine))
+    let mut state = &rest[2 + name_len..];
+    let mut journaled = 0;
+    if version >= 2 {
+        let index = state.get(..8).ok_or("truncated journal index")?;
+        journaled = u64::from_le_bytes(index.try_into().expect("8 bytes"));
+        state = &state[8..];
+    }
+    let engine = Engine::import(state).map_err(|e| e.to_string())?;
+    Ok(Saved {
+        name: name.to_string(),
+        journaled,
+        engine,
+    })
 }
 
 /// Creates the data folder if it is missing, readable by its owner only
@@ -83,15 +108,20 @@ pub fn open_to_others(dir: &Path) -> io::Result<bool> {
     Ok(fs::metadata(dir)?.permissions().mode() & 0o077 != 0)
 }
 
-/// Writes run `name`'s snapshot into `dir` atomically: encoded in full
-/// first, then a new temporary file (0600, never through a symlink or into
-/// an existing file), synced, renamed over the old snapshot, then the folder
-/// synced. Any failure removes the temporary file and leaves the old
-/// snapshot as it was.
-pub fn write(dir: &Path, name: &str, engine: &Engine) -> io::Result<PathBuf> {
-    let path = path_of(dir, name);
-    let temporary = dir.join(format!(".{name}.{EXTENSION}.tmp"));
-    let bytes = encode(name, engine)?;
+/// Writes run `name`'s snapshot (holding its journal up to record
+/// `journaled`) into `dir` atomically (see [`write_file`]).
+pub fn write(dir: &Path, name: &str, journaled: u64, engine: &Engine) -> io::Result<PathBuf> {
+    let bytes = encode(name, journaled, engine)?;
+    write_file(dir, &format!("{name}.{EXTENSION}"), &bytes)
+}
+
+/// Writes `bytes` as `dir/file` atomically: a new temporary file `.FILE.tmp`
+/// (0600, never through a symlink or into an existing file), synced,
+/// renamed over the old file, then the folder synced. Any failure removes
+/// the temporary file and leaves the old file as it was.
+pub fn write_file(dir: &Path, file: &str, bytes: &[u8]) -> io::Result<PathBuf> {
+    let path = dir.join(file);
+    let temporary = dir.join(format!(".{file}.tmp"));
     // A leftover or planted temporary name is removed, not followed: removing
     // a symlink removes the link itself.
     match fs::remove_file(&temporary) {
@@ -105,7 +135,7 @@ pub fn write(dir: &Path, name: &str, engine: &Engine) -> io::Result<PathBuf> {
         .custom_flags(libc::O_NOFOLLOW)
         .open(&temporary)
         .and_then(|mut file| {
-            file.write_all(&bytes)?;
+            file.write_all(bytes)?;
             file.sync_all()
         })
         .and_then(|()| fs::rename(&temporary, &path));
@@ -133,9 +163,9 @@ pub fn set_aside(path: &Path, suffix: &str) -> io::Result<PathBuf> {
     Ok(free)
 }
 
-/// The bytes of a snapshot file, refusing anything but a regular file: a
+/// The bytes of a file in the data folder, refusing anything but a regular file: a
 /// symlink is not followed and a FIFO cannot block the read.
-fn read_regular(path: &Path) -> io::Result<Vec<u8>> {
+pub fn read_regular(path: &Path) -> io::Result<Vec<u8>> {
     let mut file = fs::OpenOptions::new()
         .read(true)
         .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
@@ -157,8 +187,8 @@ fn read_regular(path: &Path) -> io::Result<Vec<u8>> {
 /// What [`restore`] found in a folder.
 #[derive(Debug, Default)]
 pub struct Restored {
-    /// Runs read back, with their names.
-    pub runs: Vec<(String, Engine)>,
+    /// Runs read back.
+    pub runs: Vec<Saved>,
     /// Files that could not be read, each renamed to `<file>.corrupt`, with
     /// the reason.
     pub set_aside: Vec<(PathBuf, String)>,
@@ -183,11 +213,11 @@ pub fn restore(dir: &Path) -> io::Result<Restored> {
         let outcome = read_regular(&path)
             .map_err(|e| e.to_string())
             .and_then(|bytes| decode(&bytes))
-            .and_then(|(name, engine)| {
-                if name == stem {
-                    Ok((name, engine))
+            .and_then(|saved| {
+                if saved.name == stem {
+                    Ok(saved)
                 } else {
-                    Err(format!("holds run {name:?}, not {stem:?}"))
+                    Err(format!("holds run {:?}, not {stem:?}", saved.name))
                 }
             });
         match outcome {
@@ -228,19 +258,38 @@ mod tests {
     fn a_written_snapshot_restores_the_same_run() {
         let dir = scratch("roundtrip");
         let engine = engine_with_rows();
-        write(&dir, "job-1", &engine).unwrap();
+        write(&dir, "job-1", 7, &engine).unwrap();
         let restored = restore(&dir).unwrap();
         assert!(restored.set_aside.is_empty());
-        assert_eq!(restored.runs, vec![("job-1".to_string(), engine)]);
+        let saved = Saved {
+            name: "job-1".into(),
+            journaled: 7,
+            engine,
+        };
+        assert_eq!(restored.runs, vec![saved]);
         fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_version_1_snapshot_reads_as_holding_no_journal_record() {
+        let engine = engine_with_rows();
+        let state = engine.export().unwrap();
+        let v1 = Frame {
+            version: 1,
+            ..SNAPSHOT
+        };
+        let bytes = v1.encode(&[&[3, 0][..], b"old", &state].concat());
+        let saved = decode(&bytes).unwrap();
+        assert_eq!((saved.name.as_str(), saved.journaled), ("old", 0));
+        assert_eq!(saved.engine, engine);
     }
 
     #[test]
     fn damaged_files_are_set_aside_and_the_rest_restored() {
         let dir = scratch("damaged");
         let engine = engine_with_rows();
-        write(&dir, "good", &engine).unwrap();
-        let torn = write(&dir, "torn", &engine).unwrap();
+        write(&dir, "good", 0, &engine).unwrap();
+        let torn = write(&dir, "torn", 0, &engine).unwrap();
         let bytes = fs::read(&torn).unwrap();
         fs::write(&torn, &bytes[..bytes.len() / 2]).unwrap();
         fs::write(path_of(&dir, "junk"), b"not a snapshot").unwrap();
@@ -249,7 +298,7 @@ mod tests {
 
         let restored = restore(&dir).unwrap();
         assert_eq!(restored.runs.len(), 1);
-        assert_eq!(restored.runs[0].0, "good");
+        assert_eq!(restored.runs[0].name, "good");
         assert_eq!(restored.set_aside.len(), 3);
         for want in [
             "bad magic",

@@ -95,8 +95,20 @@ fn rows_trigger_snapshots_and_a_new_service_restores_them() {
     service.handle(&observe(3, &rows, vec![0, 1]));
     let at_four = state(&service);
     service.handle(&observe(4, &rows, vec![0, 1]));
+    let at_six = state(&service);
+    let snapshot = std::fs::read(dir.join("r.litee")).unwrap();
+    let in_snapshot = litee::snapshot::decode(&snapshot).unwrap().engine.export();
+    assert_eq!(
+        in_snapshot.unwrap(),
+        at_four,
+        "the snapshot taken at 4 rows"
+    );
     let restored = Service::new(settings).unwrap();
-    assert_eq!(state(&restored), at_four, "the snapshot taken at 4 rows");
+    assert_eq!(
+        state(&restored),
+        at_six,
+        "the snapshot and the journal after it"
+    );
     std::fs::remove_dir_all(dir).unwrap();
 }
 
@@ -154,9 +166,12 @@ fn a_snapshot_the_budget_has_no_room_for_leaves_the_good_file() {
     let dir = std::env::temp_dir().join(format!("litee-budget-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let one = litee::Engine::bytes_with(&Config::new(32), 1);
+    let small = litee::Engine::bytes_with(&Config::new(16), 1);
+    // Room for a run of dim 32 and its first snapshot (three copies of it),
+    // not for that snapshot again once a small run is held too.
     let settings = Settings {
         data_dir: Some(dir.clone()),
-        max_memory: 5 * one,
+        max_memory: 4 * one + small / 2,
         ..Settings::default()
     };
     let mut service = Service::new(settings).unwrap();
@@ -167,7 +182,7 @@ fn a_snapshot_the_budget_has_no_room_for_leaves_the_good_file() {
     let file = dir.join("r.litee");
     let good = std::fs::read(&file).unwrap();
     // A second run leaves too little room to encode the first one again.
-    assert!(open_run(&mut service, 3, "s", 32).ok);
+    assert!(open_run(&mut service, 3, "s", 16).ok);
     let rows = Request {
         embeddings: Some(Embeddings::from_f64(&[0.5; 32], 32)),
         ..request(4, "observe")
@@ -205,7 +220,8 @@ fn a_snapshot_of_every_run_writes_only_the_changed_ones() {
         let reply: Reply = decode(&service.handle(&encode(&all).unwrap())).unwrap();
         reply.saved.unwrap()
     };
-    assert_eq!(snapshot(&mut service, 3), 2);
+    // Each run got its first snapshot when it was created.
+    assert_eq!(snapshot(&mut service, 3), 0);
     let rows = Request {
         run: Some("b".into()),
         embeddings: Some(Embeddings::from_f64(&[0.5, 0.5], 2)),

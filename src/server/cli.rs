@@ -7,6 +7,7 @@ use std::time::Duration;
 use clap::{Parser, ValueEnum};
 
 use crate::config::MAX_DIM;
+use crate::journal::Fsync;
 use crate::runs::Limits;
 use crate::service::replay::ReplayLimits;
 use crate::service::{auth, Settings, SnapshotEvery};
@@ -25,6 +26,14 @@ pub struct Args {
     /// every run is written there periodically, on request and at exit.
     #[arg(long, value_name = "DIR")]
     pub data_dir: Option<PathBuf>,
+
+    /// When journal records are forced to the disk. Every accepted change
+    /// is written to its run's journal before it is answered, so a killed
+    /// server loses nothing in any mode; a machine that loses power loses
+    /// nothing with always, at most about a second with everysec, and what
+    /// the operating system had not yet written with no.
+    #[arg(long, value_enum, default_value_t = FsyncMode::Everysec)]
+    pub fsync: FsyncMode,
 
     /// How often to snapshot changed runs: a time (30s, 5m, 1h) and/or a row
     /// count (100000rows); repeat or comma-separate to use both. Default with
@@ -126,6 +135,11 @@ impl Args {
                 ..Settings::default().replay
             },
             data_dir: self.data_dir.clone(),
+            fsync: match self.fsync {
+                FsyncMode::Always => Fsync::Always,
+                FsyncMode::Everysec => Fsync::EverySec,
+                FsyncMode::No => Fsync::No,
+            },
             snapshot_every: every,
             auth_keys: Vec::new(),
         }
@@ -251,6 +265,17 @@ impl FromStr for Every {
             _ => Err(format!("{s:?}: unknown unit {unit:?}; use s, m, h or rows")),
         }
     }
+}
+
+/// `--fsync` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FsyncMode {
+    /// Sync each record before its reply.
+    Always,
+    /// Sync the journals once a second.
+    Everysec,
+    /// Leave it to the operating system.
+    No,
 }
 
 /// `--log-level` values.

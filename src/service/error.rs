@@ -6,7 +6,7 @@ use thiserror::Error;
 use crate::error::quoted;
 use crate::runs::RunError;
 
-/// A refused request. Nothing changed.
+/// A refused request. Nothing changed, except after [`Refusal::NotDurable`].
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum Refusal {
     /// Not a request map, a field missing or of the wrong type.
@@ -99,6 +99,10 @@ pub enum Refusal {
         /// Each failed run and why.
         details: String,
     },
+    /// A change applied in memory that neither its journal nor a snapshot
+    /// could keep (a full or failing disk).
+    #[error("the change was applied but could not be written to the data folder ({0}); it is lost if the server stops before a later snapshot succeeds")]
+    NotDurable(String),
     /// What the request needs would pass `--max-memory`.
     #[error("{what} needs {need} bytes; {free} of this server's {budget}-byte memory budget are free (--max-memory)")]
     OutOfMemory {
@@ -139,6 +143,7 @@ impl Refusal {
             Refusal::TooManyEnvs { .. } | Refusal::TooManyImportedEnvs { .. } => "too_many_envs",
             Refusal::NoDataDir => "no_data_dir",
             Refusal::SnapshotFailed { .. } => "snapshot_failed",
+            Refusal::NotDurable(_) => "not_durable",
             Refusal::OutOfMemory { .. } => "out_of_memory",
             Refusal::Run(e) => e.code(),
         }

@@ -1,10 +1,8 @@
 //! One small handler per op: each checks its request, refuses before
 //! anything changes, applies it and fills in the reply.
 
-use std::io;
-
 use serde_bytes::ByteBuf;
-use tracing::{info, warn};
+use tracing::info;
 
 use super::protocol::{f64_bytes, Op, Reply, Request, RunInfo, WireConfig, WireFlags};
 use super::{Refusal, Service, STATE_COPIES};
@@ -103,6 +101,17 @@ impl Service {
             }
             None => self.runs.get(name).map(|_| Opened::Attached)?,
         };
+        if opened == Opened::Created {
+            // Its first snapshot, before anything is journaled for it.
+            if let Err(e) = self.save(name) {
+                self.runs.close(name)?;
+                return Err(Refusal::SnapshotFailed {
+                    failed: 1,
+                    total: 1,
+                    details: format!("{}: {e}", quoted(name)),
+                });
+            }
+        }
         let engine = self.runs.get(name)?;
         if opened == Opened::Created {
             info!(run = %name, dim = engine.config().dim, "run created");
@@ -245,22 +254,9 @@ impl Service {
         Ok(())
     }
 
-    /// Book-keeping after run `name` observed a batch: one more batch, and
-    /// a snapshot when `--snapshot-rows` says one is due.
+    /// Book-keeping after run `name` observed a batch.
     fn observed(&mut self, name: &str) -> Result<(), Refusal> {
-        self.runs.count_batch(name)?;
-        let total = self.runs.get(name)?.stats().rows;
-        let since = total - self.runs.book(name)?.rows_at_snapshot;
-        let due = self
-            .settings
-            .snapshot_every
-            .rows
-            .is_some_and(|every| since >= every);
-        if due && self.settings.data_dir.is_some() {
-            // A failed snapshot is logged; the batch itself was applied.
-            let _ = self.save(name);
-        }
-        Ok(())
+        Ok(self.runs.count_batch(name)?)
     }
 
     /// A reply's per-row arrays and the run's row count.
@@ -282,13 +278,15 @@ impl Service {
             None => self.runs.changed(),
         };
         // One run failing (a full disk) does not stop the others.
-        let failed: Vec<String> = names
-            .iter()
-            .filter_map(|name| {
-                let e = self.save(name).err()?;
-                Some(format!("{}: {e}", quoted(name)))
-            })
-            .collect();
+        let mut failed = Vec::new();
+        let mut written = Vec::new();
+        for name in names.iter() {
+            match self.write_snapshot(name) {
+                Ok(()) => written.push(name.clone()),
+                Err(e) => failed.push(format!("{}: {e}", quoted(name))),
+            }
+        }
+        self.clear_journals(&written);
         if !failed.is_empty() {
             return Err(Refusal::SnapshotFailed {
                 failed: failed.len(),
@@ -307,9 +305,31 @@ impl Service {
         self.reserve(STATE_COPIES * state.len() as u64, "importing this state")?;
         let engine = Engine::import(state.as_slice())?;
         self.check_imported(&engine, self.runs.get(name).map_or(0, Engine::bytes))?;
+        if self.runs.get(name).is_err() {
+            self.runs.check_new(name, engine.config())?;
+        }
         reply.config = Some(WireConfig::from_config(engine.config()));
         reply.rows = Some(engine.stats().rows);
-        self.runs.insert(name, engine, Book::unsaved())?;
+        // Numbered after the replaced run's journal records, so that none
+        // of them is replayed over the imported state.
+        let journaled = self.runs.book(name).map_or(0, |b| b.journaled) + 1;
+        let book = match &self.settings.data_dir {
+            Some(dir) => {
+                // Written before the run is replaced, so a failure changes nothing.
+                self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")?;
+                snapshot::write(dir, name, journaled, &engine).map_err(|e| {
+                    Refusal::SnapshotFailed {
+                        failed: 1,
+                        total: 1,
+                        details: format!("{}: {e}", quoted(name)),
+                    }
+                })?;
+                Book::restored(&engine, journaled)
+            }
+            None => Book::unsaved(journaled),
+        };
+        self.runs.insert(name, engine, book)?;
+        self.clear_journals(&[name.to_string()]);
         info!(run = %name, rows = reply.rows, "state imported");
         Ok(())
     }
@@ -337,15 +357,7 @@ impl Service {
         let name = run_name(request)?;
         let engine = self.runs.close(name)?;
         reply.rows = Some(engine.stats().rows);
-        if let Some(dir) = &self.settings.data_dir {
-            match std::fs::remove_file(snapshot::path_of(dir, name)) {
-                Ok(()) => {}
-                Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-                Err(e) => {
-                    warn!(run = %name, error = %e, "closed run's snapshot not removed")
-                }
-            }
-        }
+        self.remove_files(name);
         info!(run = %name, "run closed");
         Ok(())
     }

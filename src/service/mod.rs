@@ -3,6 +3,7 @@
 //! nothing of sockets; the ZeroMQ transport (`server`) feeds it bytes.
 
 pub mod auth;
+mod durable;
 mod error;
 mod handlers;
 pub mod protocol;
@@ -10,15 +11,17 @@ pub mod replay;
 
 pub use error::Refusal;
 
+use std::collections::BTreeMap;
 use std::io;
 use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime};
 
-use tracing::{debug, error, info, warn};
+use tracing::{debug, error, warn};
 
 use crate::engine::Engine;
 use crate::error::quoted;
-use crate::runs::{Book, Limits, Runs};
+use crate::journal::{Fsync, Journal};
+use crate::runs::{Limits, Runs};
 use crate::snapshot;
 use protocol::{
     decode, encode, Header, Op, Reply, Request, RequestHead, WireMemory, PROTOCOL_VERSION,
@@ -88,8 +91,11 @@ pub struct Settings {
     /// Most bytes the runs and the replay cache may hold, counted before
     /// anything is allocated.
     pub max_memory: u64,
-    /// Where snapshots are written and restored from; none: no persistence.
+    /// Where snapshots and journals are written and restored from; none: no
+    /// persistence.
     pub data_dir: Option<PathBuf>,
+    /// When journal records are forced to the disk.
+    pub fsync: Fsync,
     /// Periodic snapshots.
     pub snapshot_every: SnapshotEvery,
     /// Keys a request may be signed with (at most [`auth::MAX_KEYS`]);
@@ -113,19 +119,23 @@ impl Default for Settings {
             },
             max_memory: u64::MAX,
             data_dir: None,
+            fsync: Fsync::default(),
             snapshot_every: SnapshotEvery::default(),
             auth_keys: Vec::new(),
         }
     }
 }
 
-/// Runs, their snapshots and the retry cache, behind one request handler.
+/// Runs, their snapshots and journals and the retry cache, behind one
+/// request handler.
 #[derive(Debug)]
 pub struct Service {
     settings: Settings,
     runs: Runs,
     replies: ReplayCache,
+    journals: BTreeMap<String, Journal>,
     last_periodic: Instant,
+    last_sync: Instant,
     failures: AuthFailures,
 }
 
@@ -158,13 +168,16 @@ impl AuthFailures {
 
 impl Service {
     /// A service under `settings`, with every run restored from the data
-    /// folder (created if missing). Unreadable snapshots are set aside and
-    /// logged; only an unusable folder is an error.
+    /// folder (created if missing): snapshots, then the retry table, then
+    /// the journals. Unreadable files are set aside and logged; only an
+    /// unusable folder is an error.
     pub fn new(settings: Settings) -> io::Result<Self> {
         let mut service = Service {
             runs: Runs::new(settings.limits),
             replies: ReplayCache::new(settings.replay),
+            journals: BTreeMap::new(),
             last_periodic: Instant::now(),
+            last_sync: Instant::now(),
             failures: AuthFailures {
                 total: 0,
                 unlogged: 0,
@@ -177,33 +190,7 @@ impl Service {
             if snapshot::open_to_others(&dir)? {
                 warn!(dir = %dir.display(), "the data folder is readable by other users: chmod 700 it");
             }
-            let restored = snapshot::restore(&dir)?;
-            for (path, reason) in &restored.set_aside {
-                warn!(file = %path.display(), reason = %reason, "snapshot set aside, not loaded");
-            }
-            for (name, engine) in restored.runs {
-                let rows = engine.stats().rows;
-                let book = Book::restored(&engine);
-                let admitted = service
-                    .check_imported(&engine, 0)
-                    .map_err(|r| r.to_string())
-                    .and_then(|()| {
-                        service
-                            .runs
-                            .insert(&name, engine, book)
-                            .map_err(|e| e.to_string())
-                    });
-                match admitted {
-                    Ok(()) => info!(run = %name, rows, "run restored"),
-                    Err(e) => {
-                        // Renamed so that a new run of the same name cannot overwrite it.
-                        let kept =
-                            snapshot::set_aside(&snapshot::path_of(&dir, &name), "unrestored");
-                        let kept = kept.map_or_else(|e| e.to_string(), |p| p.display().to_string());
-                        warn!(run = %name, reason = %e, kept = %kept, "snapshot not restored")
-                    }
-                }
-            }
+            service.restore(&dir)?;
         }
         Ok(service)
     }
@@ -274,8 +261,12 @@ impl Service {
                 keep_for: limits.keep_for.as_secs(),
             });
         }
+        let journaled = op.journaled().then_some(request.run.as_deref()).flatten();
         let reply = match self.apply(op, &request) {
-            Ok(reply) => encode_reply(&reply),
+            Ok(reply) => match journaled {
+                Some(run) => self.journal(run, &client, seq, body, encode_reply(&reply)),
+                None => encode_reply(&reply),
+            },
             Err(r) => {
                 debug!(client = %quoted(&client), seq, op = %request.op, code = r.code(), "refused");
                 refuse(r)
@@ -283,6 +274,10 @@ impl Service {
         };
         if op.replays() {
             self.replies.record(&client, seq, reply.clone(), now);
+        }
+        // After the retry entry: a snapshot clears the journal that held it.
+        if let Some(run) = journaled {
+            self.snapshot_if_due(run);
         }
         reply
     }
@@ -346,43 +341,7 @@ impl Service {
         })
     }
 
-    /// Snapshots run `name` if a data folder is set and the memory budget
-    /// has room for its encoding.
-    fn save(&mut self, name: &str) -> io::Result<()> {
-        let Some(dir) = &self.settings.data_dir else {
-            return Ok(());
-        };
-        let engine = self.runs.get(name).map_err(io::Error::other)?;
-        self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
-            .map_err(io::Error::other)?;
-        let rows = engine.stats().rows;
-        match snapshot::write(dir, name, engine) {
-            Ok(path) => {
-                debug!(run = %name, rows, file = %path.display(), "snapshot written");
-                self.runs.saved(name, rows).map_err(io::Error::other)
-            }
-            Err(e) => {
-                error!(run = %name, error = %e, "snapshot failed");
-                Err(e)
-            }
-        }
-    }
-
-    /// Snapshots every run changed since its last snapshot; returns how
-    /// many were written and how many failed (each failure is logged).
-    pub fn save_changed(&mut self) -> (usize, usize) {
-        if self.settings.data_dir.is_none() {
-            return (0, 0);
-        }
-        let changed = self.runs.changed();
-        let written = changed
-            .iter()
-            .filter(|name| self.save(name).is_ok())
-            .count();
-        (written, changed.len() - written)
-    }
-
-    /// Runs the periodic snapshot when it is due at `now`.
+    /// Runs the periodic snapshot and journal sync when they are due at `now`.
     pub fn tick(&mut self, now: Instant) {
         if let Some(interval) = self.settings.snapshot_every.interval {
             if now.duration_since(self.last_periodic) >= interval {
@@ -390,12 +349,17 @@ impl Service {
                 self.save_changed();
             }
         }
+        self.sync_journals(now);
     }
 
-    /// How long until the next periodic snapshot is due, if any.
+    /// How long until the next periodic snapshot or journal sync is due, if any.
     pub fn until_tick(&self, now: Instant) -> Option<Duration> {
-        let interval = self.settings.snapshot_every.interval?;
-        Some((self.last_periodic + interval).saturating_duration_since(now))
+        let snapshot = self
+            .settings
+            .snapshot_every
+            .interval
+            .map(|interval| (self.last_periodic + interval).saturating_duration_since(now));
+        [snapshot, self.until_sync(now)].into_iter().flatten().min()
     }
 
     /// The runs held, by name.

@@ -167,6 +167,17 @@ impl Op {
         )
     }
 
+    /// Whether an accepted request of this op goes into its run's journal
+    /// (with a data folder): the ops that change a run in place. `open`
+    /// and `import_state` write the run's snapshot instead, `close`
+    /// removes it.
+    pub fn journaled(self) -> bool {
+        matches!(
+            self,
+            Op::Observe | Op::ObserveRollout | Op::Query | Op::EndEpisodes
+        )
+    }
+
     /// Whether a retry of this op must get the first reply rather than a
     /// fresh one: every op that changes state (a `query` moves the
     /// Thompson query stream).

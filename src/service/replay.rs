@@ -10,6 +10,31 @@
 use std::collections::{BTreeMap, HashMap};
 use std::time::{Duration, Instant};
 
+use serde::{Deserialize, Serialize};
+use serde_bytes::ByteBuf;
+
+use crate::state::Frame;
+
+/// The file the cache is kept in, in the data folder: a name no run's
+/// snapshot or journal can have (run names never start with `.`).
+pub const FILE: &str = ".replies";
+
+const SAVED: Frame = Frame {
+    magic: b"LTRPLY",
+    version: 1,
+    oldest: 1,
+    what: "a litee retry table",
+    kind: "retry table",
+};
+
+/// One client's entry as the file holds it.
+#[derive(Serialize, Deserialize)]
+struct SavedEntry {
+    client: String,
+    seq: u64,
+    reply: ByteBuf,
+}
+
 /// What the cache says about an incoming `(client, seq)`.
 #[derive(Debug, PartialEq, Eq)]
 pub enum Lookup<'a> {
@@ -124,6 +149,42 @@ impl ReplayCache {
             .insert(client.to_string(), Entry { seq, reply, age });
     }
 
+    /// Records `reply` as `client`'s answer to request `seq` unless a later
+    /// request of the client is known: how entries read back from the data
+    /// folder (the saved table, then each journal) are put together.
+    pub fn remember(&mut self, client: &str, seq: u64, reply: Vec<u8>, now: Instant) {
+        if self.entries.get(client).is_none_or(|e| e.seq < seq) {
+            self.record(client, seq, reply, now);
+        }
+    }
+
+    /// Every entry, as the bytes of the data folder's [`FILE`].
+    pub fn encode(&self) -> Vec<u8> {
+        let entries: Vec<SavedEntry> = self
+            .by_age
+            .values()
+            .map(|client| SavedEntry {
+                client: client.clone(),
+                seq: self.entries[client].seq,
+                reply: ByteBuf::from(self.entries[client].reply.clone()),
+            })
+            .collect();
+        // Strings, integers and bytes always encode.
+        SAVED.encode(&rmp_serde::to_vec(&entries).expect("plain data encodes"))
+    }
+
+    /// Remembers every entry of `bytes` (from [`ReplayCache::encode`]) as
+    /// heard at `now`; returns how many, or why the bytes cannot be read.
+    pub fn restore(&mut self, bytes: &[u8], now: Instant) -> Result<usize, String> {
+        let (_, payload) = SAVED.decode(bytes)?;
+        let entries: Vec<SavedEntry> = rmp_serde::from_slice(payload).map_err(|e| e.to_string())?;
+        let count = entries.len();
+        for entry in entries {
+            self.remember(&entry.client, entry.seq, entry.reply.into_vec(), now);
+        }
+        Ok(count)
+    }
+
     fn touch(&mut self, client: &str, now: Instant) {
         self.clock += 1;
         let age = (now, self.clock);
@@ -189,6 +250,25 @@ mod tests {
         assert_eq!(cache.lookup("a", 1, later), Lookup::New);
         assert_eq!(cache.lookup("b", 1, later), Lookup::Replay(&[2]));
         assert_eq!(cache.lookup("c", 1, later), Lookup::Replay(&[3]));
+    }
+
+    #[test]
+    fn saved_entries_come_back_and_only_a_later_seq_replaces_one() {
+        let now = Instant::now();
+        let mut cache = ReplayCache::new(limits(4, 1 << 20));
+        cache.record("a", 3, b"three".to_vec(), now);
+        cache.record("b", 9, b"nine".to_vec(), now);
+        let bytes = cache.encode();
+        let mut back = ReplayCache::new(limits(4, 1 << 20));
+        back.remember("a", 4, b"four".to_vec(), now);
+        assert_eq!(back.restore(&bytes, now), Ok(2));
+        assert_eq!(back.lookup("a", 4, now), Lookup::Replay(b"four"));
+        assert_eq!(back.lookup("b", 9, now), Lookup::Replay(b"nine"));
+        back.remember("b", 8, b"eight".to_vec(), now);
+        assert_eq!(back.lookup("b", 8, now), Lookup::Stale(9));
+        let mut torn = bytes.clone();
+        torn.truncate(bytes.len() - 1);
+        assert!(back.restore(&torn, now).unwrap_err().contains("checksum"));
     }
 
     #[test]

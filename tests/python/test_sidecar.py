@@ -405,22 +405,25 @@ def test_sigterm_then_restart_loses_nothing(tmp_path):
         assert same(remote.observe(batch, [0, 1, 2]), local.observe(batch, [0, 1, 2]))
 
 
-def test_kill_9_restores_the_last_snapshot(tmp_path):
+@pytest.mark.parametrize("fsync", ["always", "everysec", "no"])
+def test_kill_9_loses_no_acknowledged_row(tmp_path, fsync):
     data = tmp_path / "data"
     args = ["--bind", f"ipc://{tmp_path}/k.sock", "--data-dir", str(data), "--snapshot-every", "100rows"]
+    args += ["--fsync", fsync]
     rng = np.random.default_rng(3)
+    local = litee.Bonus(D)
     with Server(*args) as server:
         remote = litee.Bonus(D, backend=server.address, run="crashy")
-        for _ in range(25):
-            remote.observe(rows(rng, 4))  # the 100th row triggers a snapshot
-        saved = remote.state_dict()["state"]
-        for _ in range(5):
-            remote.observe(rows(rng, 4))  # 20 rows after it, lost in the crash
-        assert remote.stats()["rows"] == 120
+        for _ in range(30):
+            batch = rows(rng, 4)  # the 100th row triggers a snapshot; 20 rows follow it
+            assert same(remote.observe(batch), local.observe(batch))
         server.stop(signal.SIGKILL)
     with Server(*args) as server:
+        assert server.logged("journal replayed run=crashy records=5 rows=120")
         back = litee.Bonus.attach(server.address, "crashy")
-        assert back.state_dict()["state"] == saved
+        assert back.state_dict()["state"] == local.state_dict()["state"]
+        batch = rows(rng, 4)
+        assert same(back.observe(batch), local.observe(batch))
 
 
 def test_periodic_and_requested_snapshots(tmp_path):

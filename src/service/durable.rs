@@ -1,0 +1,344 @@
+//! What the data folder keeps of a service, and how it comes back.
+//!
+//! Each run has a snapshot (`NAME.litee`) and a journal (`NAME.journal`);
+//! the retry table is kept in `.replies`. The order of the writes leaves
+//! every crash point recoverable:
+//! - an accepted change is appended to its run's journal, numbered, before
+//!   its reply is sent (and synced per `--fsync`);
+//! - a snapshot names the last journal record it holds; after it, the retry
+//!   table is written and only then the journal cleared, so a retry whose
+//!   record is cleared still finds its reply;
+//! - at start: the snapshots, the saved retry table, then each journal's
+//!   records past its snapshot, replayed through the same handlers, which
+//!   give the same state bit for bit. A record at or before the snapshot's
+//!   is skipped; a torn or corrupt tail is cut off, kept aside and logged.
+
+use std::io;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use tracing::{debug, error, info, warn};
+
+use super::protocol::Reply;
+use super::{encode_reply, replay, Refusal, Service, STATE_COPIES};
+use crate::error::quoted;
+use crate::journal::{self, Fsync, Journal, Record};
+use crate::runs::Book;
+use crate::snapshot;
+
+/// How often journals are synced with `--fsync everysec`.
+const SYNC_EVERY: Duration = Duration::from_secs(1);
+
+impl Service {
+    /// Restores every run from the data folder `dir`: snapshots, retry
+    /// table, journals. Unreadable files are set aside and logged; only an
+    /// unusable folder is an error.
+    pub(super) fn restore(&mut self, dir: &Path) -> io::Result<()> {
+        let restored = snapshot::restore(dir)?;
+        for (path, reason) in &restored.set_aside {
+            warn!(file = %path.display(), reason = %reason, "snapshot set aside, not loaded");
+        }
+        for saved in restored.runs {
+            let (name, rows) = (saved.name.clone(), saved.engine.stats().rows);
+            let book = Book::restored(&saved.engine, saved.journaled);
+            let admitted = self
+                .check_imported(&saved.engine, 0)
+                .map_err(|r| r.to_string())
+                .and_then(|()| {
+                    self.runs
+                        .insert(&name, saved.engine, book)
+                        .map_err(|e| e.to_string())
+                });
+            if let Err(e) = admitted {
+                // Renamed so that a new run of the same name cannot overwrite it.
+                let kept = snapshot::set_aside(&snapshot::path_of(dir, &name), "unrestored");
+                let kept = kept.map_or_else(|e| e.to_string(), |p| p.display().to_string());
+                warn!(run = %name, reason = %e, kept = %kept, "snapshot not restored");
+                continue;
+            }
+            info!(run = %name, rows, "run restored");
+        }
+        self.restore_replies(dir);
+        let names: Vec<String> = self.runs.names().map(str::to_string).collect();
+        for name in &names {
+            self.replay_journal(dir, name)?;
+        }
+        self.set_aside_stray_journals(dir)
+    }
+
+    fn restore_replies(&mut self, dir: &Path) {
+        let path = dir.join(replay::FILE);
+        let bytes = match snapshot::read_regular(&path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => return,
+            Err(e) => return warn!(file = %path.display(), error = %e, "retry table not read"),
+        };
+        match self.replies.restore(&bytes, Instant::now()) {
+            Ok(clients) => debug!(clients, "retry table restored"),
+            Err(e) => warn!(file = %path.display(), error = %e, "retry table not read"),
+        }
+    }
+
+    /// Replays run `name`'s journal records past its snapshot, then keeps
+    /// the journal open for appending after the last whole record.
+    fn replay_journal(&mut self, dir: &Path, name: &str) -> io::Result<()> {
+        let path = journal::path_of(dir, name);
+        let contents = journal::read(&path)?;
+        let mut cut = contents.damaged;
+        let (mut replayed, now) = (0u64, Instant::now());
+        for (record, &start) in contents.records.iter().zip(&contents.starts) {
+            self.replies
+                .remember(&record.client, record.seq, record.reply.clone(), now);
+            let holds = self.runs.book(name).map_or(0, |b| b.journaled);
+            if record.index <= holds {
+                continue;
+            }
+            if let Err(reason) = self.replay(name, record, holds) {
+                cut = Some((
+                    start,
+                    format!("record {} not replayed: {reason}", record.index),
+                ));
+                break;
+            }
+            replayed += 1;
+        }
+        if let Some((at, reason)) = cut {
+            let kept = journal::cut(&path, at);
+            let kept = kept.map_or_else(|e| e.to_string(), |p| p.display().to_string());
+            warn!(run = %name, reason = %reason, kept = %kept, "journal cut short");
+        }
+        if replayed > 0 {
+            let rows = self.runs.get(name).map_or(0, |e| e.stats().rows);
+            info!(run = %name, records = replayed, rows, "journal replayed");
+        }
+        self.journals
+            .insert(name.to_string(), Journal::open(&path)?);
+        Ok(())
+    }
+
+    /// Applies one journal record to run `name`, which holds its records up
+    /// to `holds`.
+    fn replay(&mut self, name: &str, record: &Record, holds: u64) -> Result<(), String> {
+        if record.index != holds + 1 {
+            return Err(format!("expected record {}", holds + 1));
+        }
+        let (op, request) = self
+            .decode_request(&record.request)
+            .map_err(|r| r.to_string())?;
+        if !op.journaled() || request.run.as_deref() != Some(name) {
+            return Err(format!("a {} request for another run", request.op));
+        }
+        let reply = self.apply(op, &request).map_err(|r| r.to_string())?;
+        self.runs.next_record(name).map_err(|e| e.to_string())?;
+        if encode_reply(&reply) != record.reply {
+            warn!(run = %name, record = record.index, "a replayed record's reply differs from the one sent");
+        }
+        Ok(())
+    }
+
+    /// Journals of runs that were not restored (their snapshot set aside,
+    /// or the run closed by a server that stopped before removing its
+    /// journal) are renamed aside, so a new run of the same name starts
+    /// with an empty journal.
+    fn set_aside_stray_journals(&mut self, dir: &Path) -> io::Result<()> {
+        for entry in std::fs::read_dir(dir)? {
+            let path = entry?.path();
+            let stem = path
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or_default();
+            let journal = path.extension().is_some_and(|e| e == journal::EXTENSION);
+            if journal && !self.journals.contains_key(stem) {
+                match snapshot::set_aside(&path, "unrestored") {
+                    Ok(kept) => {
+                        warn!(file = %kept.display(), "journal of a run not restored, set aside")
+                    }
+                    Err(e) => {
+                        warn!(file = %path.display(), error = %e, "stray journal not set aside")
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Appends an accepted request to run `name`'s journal before its
+    /// `reply` goes out. Should the journal fail, a snapshot of the run is
+    /// tried instead; should that fail too, the reply says the change was
+    /// applied but is not durable.
+    pub(super) fn journal(
+        &mut self,
+        name: &str,
+        client: &str,
+        seq: u64,
+        body: &[u8],
+        reply: Vec<u8>,
+    ) -> Vec<u8> {
+        let Some(dir) = self.settings.data_dir.clone() else {
+            return reply;
+        };
+        let Ok(index) = self.runs.next_record(name) else {
+            return reply;
+        };
+        let record = Record {
+            index,
+            client: client.to_string(),
+            seq,
+            request: body.to_vec(),
+            reply,
+        };
+        let fsync = self.settings.fsync;
+        let written = match self.journals.get_mut(name) {
+            Some(journal) => journal.append(&record, fsync),
+            None => Journal::open(&journal::path_of(&dir, name)).and_then(|mut journal| {
+                journal.append(&record, fsync)?;
+                self.journals.insert(name.to_string(), journal);
+                Ok(())
+            }),
+        };
+        let Err(e) = written else {
+            return record.reply;
+        };
+        error!(run = %name, error = %e, "journal not written; snapshotting the run instead");
+        match self.save(name) {
+            Ok(()) => record.reply,
+            Err(snapshot) => {
+                let refusal = Refusal::NotDurable(format!("journal: {e}; snapshot: {snapshot}"));
+                encode_reply(&Reply::error(
+                    Some(seq),
+                    refusal.code(),
+                    refusal.to_string(),
+                ))
+            }
+        }
+    }
+
+    /// Snapshots run `name` when `--snapshot-every ...rows` says one is due.
+    pub(super) fn snapshot_if_due(&mut self, name: &str) {
+        let (Some(every), Ok(engine), Ok(book)) = (
+            self.settings.snapshot_every.rows,
+            self.runs.get(name),
+            self.runs.book(name),
+        ) else {
+            return;
+        };
+        if engine.stats().rows - book.rows_at_snapshot >= every {
+            // A failed snapshot is logged; the journal still holds the rows.
+            let _ = self.save(name);
+        }
+    }
+
+    /// Snapshots run `name` (with a data folder) and clears its journal.
+    pub(super) fn save(&mut self, name: &str) -> io::Result<()> {
+        self.write_snapshot(name)?;
+        self.clear_journals(&[name.to_string()]);
+        Ok(())
+    }
+
+    /// Writes run `name`'s snapshot, if a data folder is set and the memory
+    /// budget has room for its encoding.
+    pub(super) fn write_snapshot(&mut self, name: &str) -> io::Result<()> {
+        let Some(dir) = &self.settings.data_dir else {
+            return Ok(());
+        };
+        let engine = self.runs.get(name).map_err(io::Error::other)?;
+        self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
+            .map_err(io::Error::other)?;
+        let rows = engine.stats().rows;
+        let journaled = self.runs.book(name).map_err(io::Error::other)?.journaled;
+        match snapshot::write(dir, name, journaled, engine) {
+            Ok(path) => {
+                debug!(run = %name, rows, file = %path.display(), "snapshot written");
+                self.runs.saved(name, rows).map_err(io::Error::other)
+            }
+            Err(e) => {
+                error!(run = %name, error = %e, "snapshot failed");
+                Err(e)
+            }
+        }
+    }
+
+    /// Clears the journals of runs whose snapshots now hold them, once the
+    /// retry table their records carry is written. Should that fail, the
+    /// journals are kept: replaying them skips what the snapshots hold.
+    pub(super) fn clear_journals(&mut self, names: &[String]) {
+        let Some(dir) = &self.settings.data_dir else {
+            return;
+        };
+        if names.is_empty() {
+            return;
+        }
+        let saved = self
+            .reserve(2 * self.replies.bytes(), "the retry table's file")
+            .map_err(io::Error::other)
+            .and_then(|()| snapshot::write_file(dir, replay::FILE, &self.replies.encode()));
+        if let Err(e) = saved {
+            return warn!(error = %e, "retry table not written; journals kept");
+        }
+        for name in names {
+            if let Some(journal) = self.journals.get_mut(name) {
+                if let Err(e) = journal.clear() {
+                    warn!(run = %name, error = %e, "journal not cleared");
+                }
+            }
+        }
+    }
+
+    /// Snapshots every run changed since its last snapshot and clears their
+    /// journals; returns how many were written and how many failed (each
+    /// failure is logged).
+    pub fn save_changed(&mut self) -> (usize, usize) {
+        if self.settings.data_dir.is_none() {
+            return (0, 0);
+        }
+        let changed = self.runs.changed();
+        let written: Vec<String> = changed
+            .into_iter()
+            .filter(|name| self.write_snapshot(name).is_ok())
+            .collect();
+        self.clear_journals(&written);
+        let failed = self.runs.changed().len();
+        (written.len(), failed)
+    }
+
+    /// Forgets run `name`'s files: its snapshot first, so that a crash
+    /// between the two leaves a stray journal (set aside at start), never a
+    /// snapshot without the changes after it.
+    pub(super) fn remove_files(&mut self, name: &str) {
+        let Some(dir) = &self.settings.data_dir else {
+            return;
+        };
+        self.journals.remove(name);
+        for path in [snapshot::path_of(dir, name), journal::path_of(dir, name)] {
+            match std::fs::remove_file(&path) {
+                Ok(()) => {}
+                Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+                Err(e) => {
+                    warn!(run = %quoted(name), file = %path.display(), error = %e, "closed run's file not removed")
+                }
+            }
+        }
+    }
+
+    /// With `--fsync everysec`, syncs the journals written to when a second
+    /// has passed since the last sync.
+    pub(super) fn sync_journals(&mut self, now: Instant) {
+        if self.settings.fsync != Fsync::EverySec || now.duration_since(self.last_sync) < SYNC_EVERY
+        {
+            return;
+        }
+        self.last_sync = now;
+        for (name, journal) in &mut self.journals {
+            if let Err(e) = journal.sync() {
+                error!(run = %name, error = %e, "journal not synced");
+            }
+        }
+    }
+
+    /// When the next journal sync is due, if one is.
+    pub(super) fn until_sync(&self, now: Instant) -> Option<Duration> {
+        let pending =
+            self.settings.fsync == Fsync::EverySec && self.journals.values().any(Journal::unsynced);
+        pending.then(|| (self.last_sync + SYNC_EVERY).saturating_duration_since(now))
+    }
+}
