@@ -1,8 +1,12 @@
-"""95% confidence intervals for the benchmarks: Student t for a mean, Welch's t for a difference."""
+"""For the benchmarks: 95% confidence intervals (Student t for a mean, Welch's t
+for a difference), and the machine they ran on."""
 
 from __future__ import annotations
 
 import math
+import os
+import platform
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
@@ -28,3 +32,19 @@ def welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     se = math.sqrt(va + vb)
     dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)) if se > 0 else len(a) + len(b) - 2
     return float(np.mean(a) - np.mean(b)), t95(dof) * se
+
+
+def machine() -> str:
+    """The CPU model, its core count and its widest vector extensions, from /proc/cpuinfo."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    vectors = [name for name in ("avx512f", "avx2", "fma") if name in flags]
+    return f"{model}, {os.cpu_count()} cores, {' '.join(vectors) or 'no AVX'}"

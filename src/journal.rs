@@ -149,6 +149,18 @@ impl Journal {
         self.unsynced
     }
 
+    /// A second handle on the file, to sync it from another thread, when
+    /// records were written since the last sync (they count as synced from
+    /// now on).
+    pub fn take_unsynced(&mut self) -> io::Result<Option<fs::File>> {
+        if !self.unsynced {
+            return Ok(None);
+        }
+        let file = self.file.try_clone()?;
+        self.unsynced = false;
+        Ok(Some(file))
+    }
+
     /// Forces the records written so far to the disk.
     pub fn sync(&mut self) -> io::Result<()> {
         if self.unsynced {

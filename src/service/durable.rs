@@ -15,6 +15,8 @@
 
 use std::io;
 use std::path::Path;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tracing::{debug, error, info, warn};
@@ -321,17 +323,39 @@ impl Service {
     }
 
     /// With `--fsync everysec`, syncs the journals written to when a second
-    /// has passed since the last sync.
+    /// has passed since the last sync, on a thread of its own (as Redis
+    /// does), so that requests are not held while the disk catches up. A
+    /// sync still running when the next is due delays it.
     pub(super) fn sync_journals(&mut self, now: Instant) {
-        if self.settings.fsync != Fsync::EverySec || now.duration_since(self.last_sync) < SYNC_EVERY
-        {
+        let due = now.duration_since(self.last_sync) >= SYNC_EVERY;
+        if self.settings.fsync != Fsync::EverySec || !due || self.syncing.load(Ordering::Acquire) {
             return;
         }
         self.last_sync = now;
+        let mut files = Vec::new();
         for (name, journal) in &mut self.journals {
-            if let Err(e) = journal.sync() {
-                error!(run = %name, error = %e, "journal not synced");
+            match journal.take_unsynced() {
+                Ok(Some(file)) => files.push((name.clone(), file)),
+                Ok(None) => {}
+                Err(e) => error!(run = %name, error = %e, "journal not synced"),
             }
+        }
+        if files.is_empty() {
+            return;
+        }
+        self.syncing.store(true, Ordering::Release);
+        let (files, syncing) = (Arc::new(files), Arc::clone(&self.syncing));
+        let in_thread = Arc::clone(&files);
+        let spawned = std::thread::Builder::new()
+            .name("litee-fsync".into())
+            .spawn(move || {
+                sync_files(&in_thread);
+                syncing.store(false, Ordering::Release);
+            });
+        if let Err(e) = spawned {
+            warn!(error = %e, "no thread for the journal sync; syncing in line");
+            sync_files(&files);
+            self.syncing.store(false, Ordering::Release);
         }
     }
 
@@ -340,5 +364,13 @@ impl Service {
         let pending =
             self.settings.fsync == Fsync::EverySec && self.journals.values().any(Journal::unsynced);
         pending.then(|| (self.last_sync + SYNC_EVERY).saturating_duration_since(now))
+    }
+}
+
+fn sync_files(files: &[(String, std::fs::File)]) {
+    for (name, file) in files {
+        if let Err(e) = file.sync_data() {
+            error!(run = %name, error = %e, "journal not synced");
+        }
     }
 }

@@ -14,6 +14,8 @@ pub use error::Refusal;
 use std::collections::BTreeMap;
 use std::io;
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
 use tracing::{debug, error, warn};
@@ -136,6 +138,8 @@ pub struct Service {
     journals: BTreeMap<String, Journal>,
     last_periodic: Instant,
     last_sync: Instant,
+    /// Set while a journal sync runs on its own thread.
+    syncing: Arc<AtomicBool>,
     failures: AuthFailures,
 }
 
@@ -178,6 +182,7 @@ impl Service {
             journals: BTreeMap::new(),
             last_periodic: Instant::now(),
             last_sync: Instant::now(),
+            syncing: Arc::new(AtomicBool::new(false)),
             failures: AuthFailures {
                 total: 0,
                 unlogged: 0,
