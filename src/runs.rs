@@ -93,6 +93,27 @@ impl RunError {
     }
 }
 
+/// How a run's current incarnation came to be.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Origin {
+    /// Made by `open`.
+    #[default]
+    Opened,
+    /// Made, or put in place of an earlier run of the name, by `import_state`.
+    Imported,
+}
+
+/// Which incarnation of a name a run is: a number no other run of any
+/// name on the same host takes, and how it came to be. A client that names
+/// the generation it attached to learns when the run was replaced.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Lineage {
+    /// The run's generation.
+    pub generation: u64,
+    /// How it came to be.
+    pub origin: Origin,
+}
+
 /// What a host keeps beside a run's engine, for its snapshots.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Book {
@@ -105,25 +126,29 @@ pub struct Book {
     /// The index of its last journal record: its changes are numbered so a
     /// snapshot can say which of them it holds.
     pub journaled: u64,
+    /// Which incarnation of its name it is.
+    pub lineage: Lineage,
 }
 
 impl Book {
-    /// The book of a run just read back from its snapshot, which holds its
-    /// journal up to record `journaled`.
-    pub fn restored(engine: &Engine, journaled: u64) -> Self {
+    /// The book of a run as its snapshot holds it, with its journal up to
+    /// record `journaled`.
+    pub fn restored(engine: &Engine, journaled: u64, lineage: Lineage) -> Self {
         Book {
             rows_at_snapshot: engine.stats().rows,
             journaled,
+            lineage,
             ..Book::default()
         }
     }
 
     /// The book of a run not yet snapshotted, whose changes are numbered on
     /// from `journaled` (those of the run it replaces, if any).
-    pub fn unsaved(journaled: u64) -> Self {
+    pub fn unsaved(journaled: u64, lineage: Lineage) -> Self {
         Book {
             dirty: true,
             journaled,
+            lineage,
             ..Book::default()
         }
     }
@@ -151,9 +176,14 @@ impl Runs {
         }
     }
 
-    /// Creates run `name` with `config`, or attaches to it if it exists with
-    /// the same config.
-    pub fn open(&mut self, name: &str, config: Config) -> Result<Opened, RunError> {
+    /// Creates run `name` with `config` as `lineage`, or attaches to it if
+    /// it exists with the same config.
+    pub fn open(
+        &mut self,
+        name: &str,
+        config: Config,
+        lineage: Lineage,
+    ) -> Result<Opened, RunError> {
         if !valid_run_name(name) {
             return Err(RunError::BadName(name.to_string()));
         }
@@ -173,7 +203,7 @@ impl Runs {
             name.to_string(),
             Run {
                 engine,
-                book: Book::unsaved(0),
+                book: Book::unsaved(0, lineage),
             },
         );
         Ok(Opened::Created)
@@ -306,16 +336,22 @@ mod tests {
     #[test]
     fn open_creates_then_attaches_with_the_same_config() {
         let mut runs = Runs::default();
-        assert_eq!(runs.open("a", Config::new(4)), Ok(Opened::Created));
+        assert_eq!(
+            runs.open("a", Config::new(4), Lineage::default()),
+            Ok(Opened::Created)
+        );
         runs.get_mut("a").unwrap().observe(&[1.0; 4], None).unwrap();
-        assert_eq!(runs.open("a", Config::new(4)), Ok(Opened::Attached));
+        assert_eq!(
+            runs.open("a", Config::new(4), Lineage::default()),
+            Ok(Opened::Attached)
+        );
         assert_eq!(runs.get("a").unwrap().stats().rows, 1);
     }
 
     #[test]
     fn a_different_config_is_refused_showing_both() {
         let mut runs = Runs::default();
-        runs.open("a", Config::new(4)).unwrap();
+        runs.open("a", Config::new(4), Lineage::default()).unwrap();
         let err = runs
             .open(
                 "a",
@@ -323,6 +359,7 @@ mod tests {
                     alpha: 0.5,
                     ..Config::new(4)
                 },
+                Lineage::default(),
             )
             .unwrap_err();
         assert_eq!(err.code(), "config_mismatch");
@@ -340,20 +377,28 @@ mod tests {
             max_dim: 8,
         });
         assert_eq!(
-            runs.open("big", Config::new(9)).unwrap_err().code(),
+            runs.open("big", Config::new(9), Lineage::default())
+                .unwrap_err()
+                .code(),
             "dim_too_large"
         );
         assert_eq!(
-            runs.open("../x", Config::new(2)).unwrap_err().code(),
+            runs.open("../x", Config::new(2), Lineage::default())
+                .unwrap_err()
+                .code(),
             "bad_run_name"
         );
         assert_eq!(
-            runs.open("zero", Config::new(0)).unwrap_err().code(),
+            runs.open("zero", Config::new(0), Lineage::default())
+                .unwrap_err()
+                .code(),
             "invalid_config"
         );
-        runs.open("one", Config::new(2)).unwrap();
+        runs.open("one", Config::new(2), Lineage::default())
+            .unwrap();
         assert_eq!(
-            runs.open("two", Config::new(2)).unwrap_err(),
+            runs.open("two", Config::new(2), Lineage::default())
+                .unwrap_err(),
             RunError::TooManyRuns(1)
         );
         assert_eq!(runs.names().collect::<Vec<_>>(), ["one"]);
@@ -369,18 +414,18 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let mut runs = Runs::default();
         for name in ["x", "y"] {
-            runs.open(name, Config::new(3)).unwrap();
+            runs.open(name, Config::new(3), Lineage::default()).unwrap();
             runs.get_mut(name)
                 .unwrap()
                 .observe(&[0.5, 1.0, -2.0], None)
                 .unwrap();
             assert_eq!(runs.next_record(name), Ok(1));
             let engine = runs.get(name).unwrap();
-            crate::snapshot::write(&dir, name, 1, engine).unwrap();
+            crate::snapshot::write(&dir, name, 1, Lineage::default(), engine).unwrap();
         }
         let mut back = Runs::default();
         for saved in crate::snapshot::restore(&dir).unwrap().runs {
-            let book = Book::restored(&saved.engine, saved.journaled);
+            let book = Book::restored(&saved.engine, saved.journaled, saved.lineage);
             back.insert(&saved.name, saved.engine, book).unwrap();
         }
         assert_eq!(back.names().collect::<Vec<_>>(), ["x", "y"]);

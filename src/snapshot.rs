@@ -1,9 +1,10 @@
 //! Snapshot files: one run's name and state, written atomically.
 //!
 //! Layout: a frame (magic `LTRUN\0`, version, CRC-32; see
-//! `state.rs`) around the run name's length (`u16`) and UTF-8 bytes, the
-//! index of the last journal record the snapshot holds (`u64`, version 2;
-//! version 1 files hold none), then the engine's exported state (which
+//! `state.rs`) around the run name's length (`u16`) and UTF-8 bytes; in
+//! version 2, the index of the last journal record the snapshot holds
+//! (`u64`), the run's generation (`u64`) and origin (a byte: 0 opened, 1
+//! imported); then the engine's exported state (which
 //! carries its own version and checksum). A file is written to a temporary
 //! name, synced, and renamed over the old one, so a crash leaves either the
 //! old snapshot or the new one, never a torn file under the real name.
@@ -14,6 +15,7 @@ use std::os::unix::fs::{DirBuilderExt, FileTypeExt, OpenOptionsExt, PermissionsE
 use std::path::{Path, PathBuf};
 
 use crate::engine::Engine;
+use crate::runs::{Lineage, Origin};
 use crate::state::Frame;
 
 /// The snapshot file format this build writes and reads.
@@ -51,17 +53,29 @@ pub struct Saved {
     pub name: String,
     /// The index of the last journal record its state holds (0: none).
     pub journaled: u64,
+    /// Which incarnation of its name it is (generation 0 in version 1 files).
+    pub lineage: Lineage,
     /// Its state.
     pub engine: Engine,
 }
 
 /// Encodes run `name`'s snapshot, holding its journal up to record `journaled`.
-pub fn encode(name: &str, journaled: u64, engine: &Engine) -> io::Result<Vec<u8>> {
+pub fn encode(
+    name: &str,
+    journaled: u64,
+    lineage: Lineage,
+    engine: &Engine,
+) -> io::Result<Vec<u8>> {
     let state = engine.export().map_err(io::Error::other)?;
-    let mut rest = Vec::with_capacity(2 + name.len() + 8 + state.len());
+    let mut rest = Vec::with_capacity(2 + name.len() + 17 + state.len());
     rest.extend_from_slice(&(name.len() as u16).to_le_bytes());
     rest.extend_from_slice(name.as_bytes());
     rest.extend_from_slice(&journaled.to_le_bytes());
+    rest.extend_from_slice(&lineage.generation.to_le_bytes());
+    rest.push(match lineage.origin {
+        Origin::Opened => 0,
+        Origin::Imported => 1,
+    });
     rest.extend_from_slice(&state);
     Ok(SNAPSHOT.encode(&rest))
 }
@@ -79,16 +93,25 @@ pub fn decode(bytes: &[u8]) -> Result<Saved, String> {
         .filter(|n| valid_run_name(n))
         .ok_or("invalid run name")?;
     let mut state = &rest[2 + name_len..];
-    let mut journaled = 0;
+    let (mut journaled, mut lineage) = (0, Lineage::default());
     if version >= 2 {
-        let index = state.get(..8).ok_or("truncated journal index")?;
-        journaled = u64::from_le_bytes(index.try_into().expect("8 bytes"));
-        state = &state[8..];
+        let book = state
+            .get(..17)
+            .ok_or("truncated journal index and generation")?;
+        journaled = u64::from_le_bytes(book[..8].try_into().expect("8 bytes"));
+        lineage.generation = u64::from_le_bytes(book[8..16].try_into().expect("8 bytes"));
+        lineage.origin = match book[16] {
+            0 => Origin::Opened,
+            1 => Origin::Imported,
+            other => return Err(format!("unknown run origin {other}")),
+        };
+        state = &state[17..];
     }
     let engine = Engine::import(state).map_err(|e| e.to_string())?;
     Ok(Saved {
         name: name.to_string(),
         journaled,
+        lineage,
         engine,
     })
 }
@@ -109,9 +132,15 @@ pub fn open_to_others(dir: &Path) -> io::Result<bool> {
 }
 
 /// Writes run `name`'s snapshot (holding its journal up to record
-/// `journaled`) into `dir` atomically (see [`write_file`]).
-pub fn write(dir: &Path, name: &str, journaled: u64, engine: &Engine) -> io::Result<PathBuf> {
-    let bytes = encode(name, journaled, engine)?;
+/// `journaled`, as incarnation `lineage`) into `dir` atomically (see [`write_file`]).
+pub fn write(
+    dir: &Path,
+    name: &str,
+    journaled: u64,
+    lineage: Lineage,
+    engine: &Engine,
+) -> io::Result<PathBuf> {
+    let bytes = encode(name, journaled, lineage, engine)?;
     write_file(dir, &format!("{name}.{EXTENSION}"), &bytes)
 }
 
@@ -258,12 +287,17 @@ mod tests {
     fn a_written_snapshot_restores_the_same_run() {
         let dir = scratch("roundtrip");
         let engine = engine_with_rows();
-        write(&dir, "job-1", 7, &engine).unwrap();
+        let lineage = Lineage {
+            generation: 42,
+            origin: Origin::Imported,
+        };
+        write(&dir, "job-1", 7, lineage, &engine).unwrap();
         let restored = restore(&dir).unwrap();
         assert!(restored.set_aside.is_empty());
         let saved = Saved {
             name: "job-1".into(),
             journaled: 7,
+            lineage,
             engine,
         };
         assert_eq!(restored.runs, vec![saved]);
@@ -281,6 +315,7 @@ mod tests {
         let bytes = v1.encode(&[&[3, 0][..], b"old", &state].concat());
         let saved = decode(&bytes).unwrap();
         assert_eq!((saved.name.as_str(), saved.journaled), ("old", 0));
+        assert_eq!(saved.lineage, Lineage::default());
         assert_eq!(saved.engine, engine);
     }
 
@@ -288,8 +323,8 @@ mod tests {
     fn damaged_files_are_set_aside_and_the_rest_restored() {
         let dir = scratch("damaged");
         let engine = engine_with_rows();
-        write(&dir, "good", 0, &engine).unwrap();
-        let torn = write(&dir, "torn", 0, &engine).unwrap();
+        write(&dir, "good", 0, Lineage::default(), &engine).unwrap();
+        let torn = write(&dir, "torn", 0, Lineage::default(), &engine).unwrap();
         let bytes = fs::read(&torn).unwrap();
         fs::write(&torn, &bytes[..bytes.len() / 2]).unwrap();
         fs::write(path_of(&dir, "junk"), b"not a snapshot").unwrap();

@@ -40,6 +40,7 @@ fn request(client: &str, seq: u64, op: &str) -> Request {
         state: None,
         observed: None,
         episode_ends: None,
+        generation: None,
     }
 }
 
@@ -232,15 +233,17 @@ fn records_a_snapshot_already_holds_are_not_applied_again() {
 fn an_import_replaces_the_journal_and_a_close_removes_the_files() {
     let dir = scratch("import");
     let mut service = Service::new(settings(&dir, Fsync::Always)).unwrap();
-    ok(&mut service, &open("a", 1));
+    let (_, opened) = send(&mut service, &open("a", 1));
     ok(&mut service, &observe("a", 2, vec![0, 1]));
     let exported = state(&service);
     let next = a_mix_of_changes(&mut service, "a", 3);
     let import = Request {
         state: Some(serde_bytes::ByteBuf::from(exported.clone())),
+        generation: opened.generation,
         ..request("a", next, "import_state")
     };
-    ok(&mut service, &import);
+    let (_, imported) = send(&mut service, &import);
+    assert!(imported.ok, "{:?}", imported.error);
     drop(service);
     let mut back = Service::new(settings(&dir, Fsync::Always)).unwrap();
     assert_eq!(
@@ -249,7 +252,11 @@ fn an_import_replaces_the_journal_and_a_close_removes_the_files() {
         "the imported state, no record replayed over it"
     );
 
-    ok(&mut back, &request("a", next + 1, "close"));
+    let close = Request {
+        generation: imported.generation,
+        ..request("a", next + 1, "close")
+    };
+    ok(&mut back, &close);
     assert!(!dir.join("r.litee").exists() && !dir.join("r.journal").exists());
     ok(&mut back, &open("a", next + 2));
     ok(&mut back, &observe("a", next + 3, vec![7]));

@@ -116,6 +116,7 @@ fn request(client: &str, seq: u64, op: &str) -> Request {
         state: None,
         observed: None,
         episode_ends: None,
+        generation: None,
     }
 }
 
@@ -250,9 +251,10 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
         ),
         (
             "close",
-            "forgets run \"copy\" and deletes its snapshot",
+            "forgets run \"copy\" and deletes its snapshot and journal, naming its generation (2, from import_state's reply)",
             Request {
                 run: Some("copy".into()),
+                generation: Some(2),
                 ..request("c1", 12, "close")
             },
         ),
@@ -299,6 +301,19 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                 ..request("c1", 16, "observe_rollout")
             },
         ),
+        (
+            "generation-required",
+            "a close that names no generation, signed with no admin key: refused",
+            request("c1", 17, "close"),
+        ),
+        (
+            "run-replaced",
+            "a stats request naming generation 5 of run \"demo\", which is generation 1",
+            Request {
+                generation: Some(5),
+                ..request("c1", 18, "stats")
+            },
+        ),
     ];
     let mut out: Vec<(&str, &str, Vec<u8>)> = steps
         .into_iter()
@@ -337,7 +352,10 @@ type SignedStep = (&'static str, &'static str, Vec<u8>, Option<&'static [u8]>);
 
 fn play_signed() -> Vec<Vector> {
     let mut service = Service::new(Settings {
-        auth_keys: vec![VECTOR_KEY.to_vec()],
+        auth_keys: vec![auth::Key {
+            secret: VECTOR_KEY.to_vec(),
+            role: auth::Role::ReadWrite,
+        }],
         ..Settings::default()
     })
     .expect("service");

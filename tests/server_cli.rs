@@ -93,6 +93,7 @@ fn ping(seq: u64) -> Vec<u8> {
         state: None,
         observed: None,
         episode_ends: None,
+        generation: None,
     })
     .unwrap()
 }
@@ -170,4 +171,47 @@ fn with_a_key_only_signed_requests_are_answered() {
         .status()
         .unwrap();
     assert!(child.wait().unwrap().success());
+}
+
+#[test]
+fn keys_of_each_role_are_checked_at_start() {
+    let dir = std::env::temp_dir().join(format!("litee-role-keys-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = |name: &str, key: &str| {
+        let path = dir.join(name);
+        std::fs::write(&path, format!("{key}\n")).unwrap();
+        path.display().to_string()
+    };
+    let admin = file("admin", "an-admin-key-of-32-bytes-exactly");
+    let again = file("again", "an-admin-key-of-32-bytes-exactly");
+    let reader = file("reader", "a-read-only-key-of-32-bytes-too!");
+    let start = |args: &[&str]| {
+        let out = Command::new(BINARY)
+            .args(["--bind", "tcp://127.0.0.1:0"])
+            .args(args)
+            .env_remove("LITEE_AUTH_KEY")
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, stderr) = start(&["--admin-key-file", &admin, "--read-only-key-file", &again]);
+    assert_eq!(code, Some(1));
+    assert!(
+        stderr.contains("is also given by --admin-key-file"),
+        "{stderr}"
+    );
+    let (code, stderr) = start(&[
+        "--read-only-key-file",
+        &reader,
+        "--read-only-key-file",
+        &admin,
+        "--read-only-key-file",
+        &again,
+    ]);
+    assert_eq!(code, Some(1));
+    assert!(stderr.contains("3 read-only keys given"), "{stderr}");
+    std::fs::remove_dir_all(dir).unwrap();
 }

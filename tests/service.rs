@@ -19,6 +19,7 @@ fn request(seq: u64, op: &str) -> Request {
         state: None,
         observed: None,
         episode_ends: None,
+        generation: None,
     }
 }
 

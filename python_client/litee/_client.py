@@ -52,7 +52,7 @@ def encode_flags(flags: np.ndarray | None) -> dict[str, Any] | None:
 def encode_request(client: str, seq: int, op: str, **fields: Any) -> bytes:
     """One request's bytes: the header, then the op's fields in the protocol's order."""
     message: dict[str, Any] = {"v": PROTOCOL_VERSION, "client": client, "seq": seq, "op": op}
-    for name in ("run", "config", "embeddings", "env_ids", "state", "observed", "episode_ends"):
+    for name in ("run", "config", "embeddings", "env_ids", "state", "observed", "episode_ends", "generation"):
         if fields.get(name) is not None:
             message[name] = fields[name]
     return msgpack.packb(message, use_bin_type=True)
@@ -112,8 +112,12 @@ class RemoteEngine:
         self._lock = threading.Lock()
         self._pid = os.getpid()
         self._socket: zmq.Socket | None = None
+        # Every later request names the run's generation, so the server
+        # refuses it (run_replaced, run_closed) if the run is no longer this one.
+        self._generation: int | None = None
         reply = self.call("open", config=config)
         self._config = dict(reply["config"])
+        self._generation = reply.get("generation")
 
     def _connect(self) -> zmq.Socket:
         socket = zmq.Context.instance().socket(zmq.DEALER)
@@ -131,6 +135,7 @@ class RemoteEngine:
     def call(self, op: str, **fields: Any) -> dict[str, Any]:
         """Sends one request and returns its reply; raises LiteeError on a refusal."""
         fields.setdefault("run", self.run)
+        fields.setdefault("generation", self._generation)
         with self._lock:
             if self._pid != os.getpid():  # a forked child must not share the parent's socket
                 self._socket, self._pid = None, os.getpid()
@@ -217,7 +222,8 @@ class RemoteEngine:
         return self.call("export_state")["state"]
 
     def import_state(self, state: bytes) -> None:
-        self._config = dict(self.call("import_state", state=state)["config"])
+        reply = self.call("import_state", state=state)
+        self._config, self._generation = dict(reply["config"]), reply.get("generation")
 
     def snapshot(self) -> None:
         self.call("snapshot")

@@ -9,8 +9,9 @@ use clap::{Parser, ValueEnum};
 use crate::config::MAX_DIM;
 use crate::journal::Fsync;
 use crate::runs::Limits;
+use crate::service::auth::{self, Role};
 use crate::service::replay::ReplayLimits;
-use crate::service::{auth, Settings, SnapshotEvery};
+use crate::service::{Settings, SnapshotEvery};
 
 /// Serve Litee exploration bonuses over ZeroMQ: named runs, each with its
 /// own covariance state, answering batches of critic embeddings.
@@ -100,6 +101,17 @@ pub struct Args {
     /// keys. Without a key, the server listens on loopback and ipc only.
     #[arg(long, value_name = "FILE")]
     pub auth_key_file: Vec<PathBuf>,
+
+    /// A file holding an admin key: requests signed with it may also close
+    /// or replace a run without naming its generation. Up to two.
+    #[arg(long, value_name = "FILE")]
+    pub admin_key_file: Vec<PathBuf>,
+
+    /// A file holding a read-only key: requests signed with it may only
+    /// ping, attach to a run, query, read stats, list runs and export a
+    /// state. Up to two.
+    #[arg(long, value_name = "FILE")]
+    pub read_only_key_file: Vec<PathBuf>,
 }
 
 /// The environment variable that holds auth keys (comma-separated), for the
@@ -145,44 +157,60 @@ impl Args {
         }
     }
 
-    /// The auth keys of `--auth-key-file` and `LITEE_AUTH_KEY` (read from
-    /// `variable`), each checked.
-    pub fn auth_keys(&self, variable: Option<String>) -> Result<Vec<Vec<u8>>, String> {
+    /// The keys of `--auth-key-file` and `LITEE_AUTH_KEY` (read from
+    /// `variable`; read-write), `--admin-key-file` and
+    /// `--read-only-key-file`, each checked: at least [`auth::MIN_KEY_LEN`]
+    /// bytes, at most [`auth::MAX_KEYS`] per role, none given twice.
+    pub fn auth_keys(&self, variable: Option<String>) -> Result<Vec<auth::Key>, String> {
         let mut keys = Vec::new();
-        for path in &self.auth_key_file {
-            let text = std::fs::read(path)
-                .map_err(|e| format!("--auth-key-file {}: {e}", path.display()))?;
-            keys.push((
-                text.trim_ascii().to_vec(),
-                format!("--auth-key-file {}", path.display()),
-            ));
+        let files = [
+            ("--auth-key-file", &self.auth_key_file, Role::ReadWrite),
+            ("--admin-key-file", &self.admin_key_file, Role::Admin),
+            (
+                "--read-only-key-file",
+                &self.read_only_key_file,
+                Role::ReadOnly,
+            ),
+        ];
+        for (flag, paths, role) in files {
+            for path in paths {
+                let from = format!("{flag} {}", path.display());
+                let text = std::fs::read(path).map_err(|e| format!("{from}: {e}"))?;
+                keys.push((text.trim_ascii().to_vec(), from, role));
+            }
         }
         for key in variable.iter().flat_map(|v| v.split(',')) {
-            keys.push((
-                key.trim().as_bytes().to_vec(),
-                AUTH_KEY_VARIABLE.to_string(),
-            ));
+            let from = AUTH_KEY_VARIABLE.to_string();
+            keys.push((key.trim().as_bytes().to_vec(), from, Role::ReadWrite));
         }
-        if keys.len() > auth::MAX_KEYS {
-            return Err(format!(
-                "{} auth keys given; at most {} are accepted at once (the current one and the next)",
-                keys.len(),
-                auth::MAX_KEYS
-            ));
+        for role in [Role::Admin, Role::ReadWrite, Role::ReadOnly] {
+            let count = keys.iter().filter(|(_, _, r)| *r == role).count();
+            if count > auth::MAX_KEYS {
+                return Err(format!(
+                    "{count} {} keys given; at most {} per role are accepted at once (the current one and the next)",
+                    role.as_str(),
+                    auth::MAX_KEYS
+                ));
+            }
         }
-        keys.into_iter()
-            .map(|(key, from)| {
-                if key.len() < auth::MIN_KEY_LEN {
-                    Err(format!(
-                        "the auth key from {from} is {} bytes; use at least {} (for example `openssl rand -hex 32`)",
-                        key.len(),
-                        auth::MIN_KEY_LEN
-                    ))
-                } else {
-                    Ok(key)
-                }
-            })
-            .collect()
+        for (i, (key, from, _)) in keys.iter().enumerate() {
+            if key.len() < auth::MIN_KEY_LEN {
+                return Err(format!(
+                    "the auth key from {from} is {} bytes; use at least {} (for example `openssl rand -hex 32`)",
+                    key.len(),
+                    auth::MIN_KEY_LEN
+                ));
+            }
+            if let Some((_, first, _)) = keys[..i].iter().find(|(other, _, _)| other == key) {
+                return Err(format!(
+                    "the key from {from} is also given by {first}; give each key once"
+                ));
+            }
+        }
+        Ok(keys
+            .into_iter()
+            .map(|(secret, _, role)| auth::Key { secret, role })
+            .collect())
     }
 }
 

@@ -23,9 +23,44 @@ pub const FRAME_LEN: usize = 8 + 8 + 32;
 /// The shortest key accepted, in bytes.
 pub const MIN_KEY_LEN: usize = 16;
 
-/// The most keys accepted at once (the current one and the next, while
-/// clients move over).
+/// The most keys of one role accepted at once (the current one and the
+/// next, while clients move over).
 pub const MAX_KEYS: usize = 2;
+
+/// What a key lets its holder do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Everything, including `close` and `import_state` over a run without
+    /// naming its generation.
+    Admin,
+    /// Everything but replacing or closing a run whose generation the
+    /// request does not name. Every request on a server without keys has
+    /// this role.
+    ReadWrite,
+    /// `ping`, attaching (`open` without a config), `query`, `stats`,
+    /// `list_runs` and `export_state`.
+    ReadOnly,
+}
+
+impl Role {
+    /// The role's name, as the command line and messages spell it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Admin => "admin",
+            Role::ReadWrite => "read-write",
+            Role::ReadOnly => "read-only",
+        }
+    }
+}
+
+/// A key requests may be signed with, and the role it gives.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Key {
+    /// The key's bytes (at least [`MIN_KEY_LEN`]).
+    pub secret: Vec<u8>,
+    /// What requests signed with it may do.
+    pub role: Role,
+}
 
 type HmacSha256 = Hmac<Sha256>;
 
@@ -85,14 +120,14 @@ impl std::fmt::Display for Failure {
 
 /// Checks `request`'s auth frame against `keys` at `now`: its time within
 /// `window` of `now`, its MAC that of one of the keys (compared in constant
-/// time).
+/// time). Returns the role of the key that signed it.
 pub fn verify(
-    keys: &[Vec<u8>],
+    keys: &[Key],
     request: &[u8],
     frame: Option<&[u8]>,
     now: SystemTime,
     window: Duration,
-) -> Result<(), Failure> {
+) -> Result<Role, Failure> {
     let frame = frame
         .filter(|f| is_auth_frame(f))
         .ok_or(Failure::Unsigned)?;
@@ -107,14 +142,11 @@ pub fn verify(
     }
     let tag = &frame[16..];
     // Every key is tried, so the time taken does not say which one matched.
-    let matched = keys.iter().fold(false, |found, key| {
-        mac(key, time, request).verify_slice(tag).is_ok() | found
+    let matched = keys.iter().fold(None, |found, key| {
+        let this = mac(&key.secret, time, request).verify_slice(tag).is_ok();
+        found.or(this.then_some(key.role))
     });
-    if matched {
-        Ok(())
-    } else {
-        Err(Failure::BadMac)
-    }
+    matched.ok_or(Failure::BadMac)
 }
 
 #[cfg(test)]
@@ -123,6 +155,24 @@ mod tests {
 
     const KEY: &[u8] = b"a key of at least sixteen bytes";
 
+    fn keys(secrets: &[&[u8]]) -> Vec<Key> {
+        let role = |i| {
+            if i == 0 {
+                Role::ReadWrite
+            } else {
+                Role::ReadOnly
+            }
+        };
+        secrets
+            .iter()
+            .enumerate()
+            .map(|(i, secret)| Key {
+                secret: secret.to_vec(),
+                role: role(i),
+            })
+            .collect()
+    }
+
     #[test]
     fn a_signed_request_verifies_and_a_changed_one_does_not() {
         let now = SystemTime::now();
@@ -130,41 +180,36 @@ mod tests {
         let frame = sign(KEY, b"request", now);
         assert!(is_auth_frame(&frame));
         assert_eq!(
-            verify(&[KEY.to_vec()], b"request", Some(&frame), now, window),
-            Ok(())
+            verify(&keys(&[KEY]), b"request", Some(&frame), now, window),
+            Ok(Role::ReadWrite)
         );
-        let other = b"another key, sixteen bytes or more".to_vec();
+        let other: &[u8] = b"another key, sixteen bytes or more";
         assert_eq!(
-            verify(
-                &[other.clone(), KEY.to_vec()],
-                b"request",
-                Some(&frame),
-                now,
-                window
-            ),
-            Ok(())
+            verify(&keys(&[other, KEY]), b"request", Some(&frame), now, window),
+            Ok(Role::ReadOnly),
+            "the role of the key that signed it"
         );
         assert_eq!(
-            verify(&[other], b"request", Some(&frame), now, window),
+            verify(&keys(&[other]), b"request", Some(&frame), now, window),
             Err(Failure::BadMac)
         );
         assert_eq!(
-            verify(&[KEY.to_vec()], b"requesT", Some(&frame), now, window),
+            verify(&keys(&[KEY]), b"requesT", Some(&frame), now, window),
             Err(Failure::BadMac)
         );
         let mut tampered = frame.clone();
         tampered[8] ^= 1; // a millisecond off, same MAC
         assert_eq!(
-            verify(&[KEY.to_vec()], b"request", Some(&tampered), now, window),
+            verify(&keys(&[KEY]), b"request", Some(&tampered), now, window),
             Err(Failure::BadMac)
         );
         assert_eq!(
-            verify(&[KEY.to_vec()], b"request", None, now, window),
+            verify(&keys(&[KEY]), b"request", None, now, window),
             Err(Failure::Unsigned)
         );
         let late = now + Duration::from_secs(61);
         assert!(matches!(
-            verify(&[KEY.to_vec()], b"request", Some(&frame), late, window),
+            verify(&keys(&[KEY]), b"request", Some(&frame), late, window),
             Err(Failure::OutOfWindow { .. })
         ));
     }

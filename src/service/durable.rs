@@ -25,8 +25,17 @@ use super::protocol::Reply;
 use super::{encode_reply, replay, Refusal, Service, STATE_COPIES};
 use crate::error::quoted;
 use crate::journal::{self, Fsync, Journal, Record};
-use crate::runs::Book;
+use crate::runs::{Book, Lineage, Origin};
 use crate::snapshot;
+
+/// The file that holds the next generation, in the data folder.
+const GENERATION_FILE: &str = ".generation";
+
+/// The next generation, as the data folder `dir` holds it.
+fn read_generation(dir: &Path) -> Option<u64> {
+    let bytes = snapshot::read_regular(&dir.join(GENERATION_FILE)).ok()?;
+    Some(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?))
+}
 
 /// How often journals are synced with `--fsync everysec`.
 const SYNC_EVERY: Duration = Duration::from_secs(1);
@@ -36,13 +45,16 @@ impl Service {
     /// table, journals. Unreadable files are set aside and logged; only an
     /// unusable folder is an error.
     pub(super) fn restore(&mut self, dir: &Path) -> io::Result<()> {
+        // A data folder numbers its own generations, from 1.
+        self.next_generation = read_generation(dir).unwrap_or(1);
         let restored = snapshot::restore(dir)?;
         for (path, reason) in &restored.set_aside {
             warn!(file = %path.display(), reason = %reason, "snapshot set aside, not loaded");
         }
         for saved in restored.runs {
             let (name, rows) = (saved.name.clone(), saved.engine.stats().rows);
-            let book = Book::restored(&saved.engine, saved.journaled);
+            let book = Book::restored(&saved.engine, saved.journaled, saved.lineage);
+            self.next_generation = self.next_generation.max(saved.lineage.generation + 1);
             let admitted = self
                 .check_imported(&saved.engine, 0)
                 .map_err(|r| r.to_string())
@@ -215,6 +227,25 @@ impl Service {
         }
     }
 
+    /// The lineage of a run about to be made: a generation no run of this
+    /// data folder (or, without one, of this server's life) had, written
+    /// to the folder before it is used.
+    pub(super) fn new_lineage(&mut self, origin: Origin) -> Result<Lineage, Refusal> {
+        let generation = self.next_generation;
+        if let Some(dir) = &self.settings.data_dir {
+            let next = (generation + 1).to_le_bytes();
+            snapshot::write_file(dir, GENERATION_FILE, &next).map_err(|e| {
+                Refusal::SnapshotFailed {
+                    failed: 1,
+                    total: 1,
+                    details: format!("{GENERATION_FILE}: {e}"),
+                }
+            })?;
+        }
+        self.next_generation += 1;
+        Ok(Lineage { generation, origin })
+    }
+
     /// Snapshots run `name` when `--snapshot-every ...rows` says one is due.
     pub(super) fn snapshot_if_due(&mut self, name: &str) {
         let (Some(every), Ok(engine), Ok(book)) = (
@@ -247,8 +278,8 @@ impl Service {
         self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")
             .map_err(io::Error::other)?;
         let rows = engine.stats().rows;
-        let journaled = self.runs.book(name).map_err(io::Error::other)?.journaled;
-        match snapshot::write(dir, name, journaled, engine) {
+        let book = self.runs.book(name).map_err(io::Error::other)?;
+        match snapshot::write(dir, name, book.journaled, book.lineage, engine) {
             Ok(path) => {
                 debug!(run = %name, rows, file = %path.display(), "snapshot written");
                 self.runs.saved(name, rows).map_err(io::Error::other)

@@ -3,8 +3,19 @@
 
 use thiserror::Error;
 
+use super::protocol::Op;
 use crate::error::quoted;
-use crate::runs::RunError;
+use crate::runs::{Origin, RunError};
+
+/// The ops a read-only key may send, for [`Refusal::Forbidden`].
+fn read_only_ops() -> String {
+    let ops: Vec<&str> = Op::ALL
+        .iter()
+        .filter(|(_, op)| op.read_only(false))
+        .map(|(name, _)| *name)
+        .collect();
+    format!("{} (open without a config, to attach)", ops.join(", "))
+}
 
 /// A refused request. Nothing changed, except after [`Refusal::NotDurable`].
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -28,6 +39,38 @@ pub enum Refusal {
         size: usize,
         /// `--max-message-bytes`.
         limit: usize,
+    },
+    /// An op a read-only key may not send.
+    #[error("the request is signed with a read-only key, which may send only {}; {} needs a read-write or admin key", read_only_ops(), quoted(.0))]
+    Forbidden(String),
+    /// `close` or `import_state` over a run, naming neither its generation
+    /// nor signed with an admin key.
+    #[error("{} would replace or remove run {} and names no generation: send the run's generation (from open's reply or list_runs) as `generation`, or sign with an admin key", quoted(.op), quoted(.run))]
+    GenerationRequired {
+        /// The op.
+        op: String,
+        /// The run.
+        run: String,
+    },
+    /// The run the client attached to was replaced by another of its name.
+    #[error("run {} is not the one this client attached to (generation {yours}): it was {} since, and is now generation {now}; attach again to use the new run", quoted(.run), match .origin { Origin::Opened => "closed and opened again", Origin::Imported => "replaced by import_state" })]
+    RunReplaced {
+        /// The run's name.
+        run: String,
+        /// The generation the request named.
+        yours: u64,
+        /// The run's generation now.
+        now: u64,
+        /// How the new run came to be.
+        origin: Origin,
+    },
+    /// The run the client attached to was closed.
+    #[error("run {} (generation {generation}), which this client attached to, was closed", quoted(.run))]
+    RunClosed {
+        /// The run's name.
+        run: String,
+        /// The generation the request named.
+        generation: u64,
     },
     /// A `seq` older than the client's latest state-changing request.
     #[error("seq {seq} is older than this client's latest request ({latest}); not applied")]
@@ -135,6 +178,10 @@ impl Refusal {
             Refusal::UnknownOp(_) => "unknown_op",
             Refusal::Unauthenticated(_) => "unauthenticated",
             Refusal::MessageTooLarge { .. } => "message_too_large",
+            Refusal::Forbidden(_) => "forbidden",
+            Refusal::GenerationRequired { .. } => "generation_required",
+            Refusal::RunReplaced { .. } => "run_replaced",
+            Refusal::RunClosed { .. } => "run_closed",
             Refusal::StaleSeq { .. } => "stale_seq",
             Refusal::ReplayCacheFull { .. } => "replay_cache_full",
             Refusal::BadEmbeddings(_) => "bad_embeddings",

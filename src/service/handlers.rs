@@ -4,12 +4,13 @@
 use serde_bytes::ByteBuf;
 use tracing::info;
 
+use super::auth::Role;
 use super::protocol::{f64_bytes, Op, Reply, Request, RunInfo, WireConfig, WireFlags};
 use super::{Refusal, Service, STATE_COPIES};
 use crate::config::Scope;
 use crate::engine::{rollout_sides, Bonuses, Engine, FlagsBuf, Rollout};
 use crate::error::quoted;
-use crate::runs::{Book, Opened, RunError};
+use crate::runs::{Book, Lineage, Opened, Origin, RunError};
 use crate::snapshot;
 
 /// What a batch is for: a query, or an observe with its env ids.
@@ -42,6 +43,39 @@ impl Service {
             Op::ListRuns => self.list_runs(reply_to),
         }
         Ok(reply)
+    }
+
+    /// Whether a request signed as `role` may be applied to the run it
+    /// names: the role allows its op, the run is the generation it names,
+    /// and a `close` or an `import_state` over a run names the run's
+    /// generation or is signed with an admin key.
+    pub(super) fn admit(&self, op: Op, request: &Request, role: Role) -> Result<(), Refusal> {
+        if role == Role::ReadOnly && !op.read_only(request.config.is_some()) {
+            return Err(Refusal::Forbidden(request.op.clone()));
+        }
+        let Some(run) = request.run.as_deref() else {
+            return Ok(());
+        };
+        let now = self.runs.book(run).ok().map(|book| book.lineage);
+        match (request.generation, now) {
+            (Some(generation), None) => Err(Refusal::RunClosed {
+                run: run.to_string(),
+                generation,
+            }),
+            (Some(yours), Some(now)) if yours != now.generation => Err(Refusal::RunReplaced {
+                run: run.to_string(),
+                yours,
+                now: now.generation,
+                origin: now.origin,
+            }),
+            (None, Some(_)) if matches!(op, Op::Close | Op::ImportState) && role != Role::Admin => {
+                Err(Refusal::GenerationRequired {
+                    op: request.op.clone(),
+                    run: run.to_string(),
+                })
+            }
+            _ => Ok(()),
+        }
     }
 
     fn end_episodes(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
@@ -77,6 +111,7 @@ impl Service {
                     rows: engine.stats().rows,
                     batches: self.runs.book(name).ok()?.batches,
                     bytes: engine.bytes(),
+                    generation: self.runs.book(name).ok()?.lineage.generation,
                 })
             })
             .collect();
@@ -96,8 +131,11 @@ impl Service {
                     let matrices = usize::from(config.scope == Scope::Run);
                     let need = Engine::bytes_with(&config, matrices);
                     self.reserve(need, format!("a run of dim {}", config.dim))?;
+                    let lineage = self.new_lineage(Origin::Opened)?;
+                    self.runs.open(name, config, lineage)?
+                } else {
+                    self.runs.open(name, config, Lineage::default())?
                 }
-                self.runs.open(name, config)?
             }
             None => self.runs.get(name).map(|_| Opened::Attached)?,
         };
@@ -125,6 +163,7 @@ impl Service {
         );
         reply.config = Some(WireConfig::from_config(engine.config()));
         reply.rows = Some(engine.stats().rows);
+        reply.generation = Some(self.runs.book(name)?.lineage.generation);
         Ok(())
     }
 
@@ -313,20 +352,22 @@ impl Service {
         // Numbered after the replaced run's journal records, so that none
         // of them is replayed over the imported state.
         let journaled = self.runs.book(name).map_or(0, |b| b.journaled) + 1;
+        let lineage = self.new_lineage(Origin::Imported)?;
+        reply.generation = Some(lineage.generation);
         let book = match &self.settings.data_dir {
             Some(dir) => {
                 // Written before the run is replaced, so a failure changes nothing.
                 self.reserve(STATE_COPIES * engine.bytes(), "this snapshot")?;
-                snapshot::write(dir, name, journaled, &engine).map_err(|e| {
+                snapshot::write(dir, name, journaled, lineage, &engine).map_err(|e| {
                     Refusal::SnapshotFailed {
                         failed: 1,
                         total: 1,
                         details: format!("{}: {e}", quoted(name)),
                     }
                 })?;
-                Book::restored(&engine, journaled)
+                Book::restored(&engine, journaled, lineage)
             }
-            None => Book::unsaved(journaled),
+            None => Book::unsaved(journaled, lineage),
         };
         self.runs.insert(name, engine, book)?;
         self.clear_journals(&[name.to_string()]);

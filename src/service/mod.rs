@@ -103,7 +103,7 @@ pub struct Settings {
     /// Keys a request may be signed with (at most [`auth::MAX_KEYS`]);
     /// empty: requests need no signature. A signature's time must be within
     /// `replay.keep_for` of the server's clock.
-    pub auth_keys: Vec<Vec<u8>>,
+    pub auth_keys: Vec<auth::Key>,
 }
 
 impl Default for Settings {
@@ -140,6 +140,8 @@ pub struct Service {
     last_sync: Instant,
     /// Set while a journal sync runs on its own thread.
     syncing: Arc<AtomicBool>,
+    /// The generation the next run made will have.
+    next_generation: u64,
     failures: AuthFailures,
 }
 
@@ -183,6 +185,11 @@ impl Service {
             last_periodic: Instant::now(),
             last_sync: Instant::now(),
             syncing: Arc::new(AtomicBool::new(false)),
+            // Without a data folder, numbered from the start time (µs), so
+            // a restarted server does not hand out a generation again.
+            next_generation: SystemTime::now()
+                .duration_since(SystemTime::UNIX_EPOCH)
+                .map_or(1, |t| t.as_micros() as u64),
             failures: AuthFailures {
                 total: 0,
                 unlogged: 0,
@@ -216,14 +223,18 @@ impl Service {
     /// [`Service::handle_signed`] with the clock read as `now` (the tests'
     /// fixed time).
     pub fn handle_at(&mut self, body: &[u8], auth: Option<&[u8]>, now: SystemTime) -> Vec<u8> {
+        let mut role = auth::Role::ReadWrite;
         if !self.settings.auth_keys.is_empty() {
             let window = self.settings.replay.keep_for;
-            if let Err(failure) = auth::verify(&self.settings.auth_keys, body, auth, now, window) {
-                self.failures.count(&failure);
-                // The seq, read leniently, only lets the client match the refusal.
-                let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
-                let refusal = Refusal::Unauthenticated(failure.to_string());
-                return encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()));
+            match auth::verify(&self.settings.auth_keys, body, auth, now, window) {
+                Ok(signed) => role = signed,
+                Err(failure) => {
+                    self.failures.count(&failure);
+                    // The seq, read leniently, only lets the client match the refusal.
+                    let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
+                    let refusal = Refusal::Unauthenticated(failure.to_string());
+                    return encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()));
+                }
             }
         }
         let header: Result<Header, String> = decode(body);
@@ -252,6 +263,9 @@ impl Service {
             Ok(decoded) => decoded,
             Err(r) => return refuse(r),
         };
+        if let Err(r) = self.admit(op, &request, role) {
+            return refuse(r);
+        }
         if op.replays()
             && !self.replies.make_room(
                 &client,

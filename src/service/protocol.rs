@@ -46,6 +46,10 @@ pub struct Request {
     /// `observe_rollout`: which transitions end their episode (default: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episode_ends: Option<WireFlags>,
+    /// The generation of the run the client attached to (from `open`'s
+    /// reply): the request is refused if the run is now another one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub generation: Option<u64>,
 }
 
 /// A request without its bulk fields (`embeddings`, `env_ids`, `state`),
@@ -67,6 +71,9 @@ pub struct RequestHead {
     /// `open`: the run's config.
     #[serde(default)]
     pub config: Option<WireConfig>,
+    /// The generation the client attached to.
+    #[serde(default)]
+    pub generation: Option<u64>,
 }
 
 impl From<RequestHead> for Request {
@@ -83,6 +90,7 @@ impl From<RequestHead> for Request {
             state: None,
             observed: None,
             episode_ends: None,
+            generation: head.generation,
         }
     }
 }
@@ -176,6 +184,16 @@ impl Op {
             self,
             Op::Observe | Op::ObserveRollout | Op::Query | Op::EndEpisodes
         )
+    }
+
+    /// Whether a read-only key may send this op (`open` only to attach,
+    /// without a config).
+    pub fn read_only(self, with_config: bool) -> bool {
+        match self {
+            Op::Ping | Op::Query | Op::Stats | Op::ListRuns | Op::ExportState => true,
+            Op::Open => !with_config,
+            _ => false,
+        }
     }
 
     /// Whether a retry of this op must get the first reply rather than a
@@ -463,6 +481,9 @@ pub struct Reply {
     /// `stats`, `list_runs`: the server's memory budget and what it holds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub memory: Option<WireMemory>,
+    /// `open`, `import_state`: the run's generation, for later requests to name.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub generation: Option<u64>,
 }
 
 /// The server's memory budget on the wire.
@@ -522,6 +543,8 @@ pub struct RunInfo {
     pub batches: u64,
     /// The most bytes its state holds.
     pub bytes: u64,
+    /// Its generation.
+    pub generation: u64,
 }
 
 /// Encodes a message as the protocol writes it: a MessagePack map.

@@ -194,7 +194,11 @@ def bad_requests():
             req("observe", run="episodic", embeddings=encode_embeddings(np.ones((9, D))), env_ids=list(range(9))),
             "too_many_envs",
         ),
-        ("garbage state", req("import_state", run="victim", state=b"LITEE\x00garbage"), "invalid_state"),
+        ("garbage state", req("import_state", run="newcomer", state=b"LITEE\x00garbage"), "invalid_state"),
+        ("import over a run, no generation", req("import_state", run="victim", state=b"x"), "generation_required"),
+        ("close naming no generation", req("close", run="victim"), "generation_required"),
+        ("a generation the run is not", req("observe", run="victim", embeddings=good, generation=1), "run_replaced"),
+        ("a generation of a closed run", req("stats", run="nobody", generation=1), "run_closed"),
         ("snapshot without a data dir", req("snapshot"), "no_data_dir"),
     ]
 
@@ -471,9 +475,28 @@ def test_close_forgets_the_run_and_its_snapshot(tmp_path):
         bonus.snapshot()
         assert (data / "brief.litee").exists()
         bonus._engine.call("close")
-        assert not (data / "brief.litee").exists()
-        with pytest.raises(litee.LiteeError, match="unknown run"):
+        assert not (data / "brief.litee").exists() and not (data / "brief.journal").exists()
+        with pytest.raises(litee.LiteeError, match="which this client attached to, was closed") as closed:
             bonus.stats()
+        assert closed.value.code == "run_closed"
+
+
+def test_a_client_is_told_when_its_run_was_reopened_or_replaced_never_served_another(tmp_path):
+    with Server("--bind", f"ipc://{tmp_path}/g.sock") as server:
+        first = litee.Bonus(D, backend=server.address, run="shared")
+        other = litee.Bonus.attach(server.address, "shared")
+        first.observe(np.ones((3, D)))
+        other.load_state_dict(litee.Bonus(D).state_dict())  # replaces the run: a new generation
+        with pytest.raises(litee.LiteeError, match="replaced by import_state") as replaced:
+            first.observe(np.ones((1, D)))
+        assert replaced.value.code == "run_replaced"
+        assert other.stats()["rows"] == 0, "the refused batch went nowhere"
+        other._engine.call("close")
+        litee.Bonus(D, backend=server.address, run="shared")
+        with pytest.raises(litee.LiteeError, match="closed and opened again"):
+            other.observe(np.ones((1, D)))
+        again = litee.Bonus.attach(server.address, "shared")
+        assert again.stats()["rows"] == 0
 
 
 def test_python_m_litee_serve_runs_the_same_server(tmp_path):
