@@ -68,10 +68,11 @@ class Process:
 
     def __init__(self, args: list[str], log: Path) -> None:
         self.log = log
+        before = log.stat().st_size if log.exists() else 0
         with open(log, "a") as stream:
             self.process = subprocess.Popen([str(BINARY), *args], stdout=subprocess.DEVNULL, stderr=stream)
         deadline = time.monotonic() + 30
-        while '"ready"' not in log.read_text():
+        while '"ready"' not in log.read_bytes()[before:].decode(errors="replace"):
             if self.process.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"litee-server did not start:\n{log.read_text()}")
             time.sleep(0.01)
@@ -110,6 +111,9 @@ def chaos(
     ]
     for worker in workers:
         worker.start()
+    # Kills start once the clients are at work (spawned clients take a while to import).
+    while '"run created"' not in log.read_text() and any(worker.is_alive() for worker in workers):
+        time.sleep(0.01)
     kills = 0
     while any(worker.is_alive() for worker in workers):
         time.sleep(rng.uniform(*kill_every))
