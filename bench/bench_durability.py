@@ -3,7 +3,9 @@ folder, and with `--data-dir` in each `--fsync` mode, side by side in one run.
 
 B = 1: the p50 and p99 latency of one observe. B = 64: embeddings per second.
 Each figure comes with its ratio to the server without a data folder,
-measured in the same run. The data folder is a temporary folder (the
+measured in the same run. The modes are measured in turn, `--rounds` times
+over, and each keeps its best round, so that a load that drifts during the
+run (a shared machine) does not favour the mode measured last. The data folder is a temporary folder (the
 machine's disk; `--tmp DIR` picks another, for example a tmpfs or the disk
 a real deployment would use).
 
@@ -61,14 +63,27 @@ def measure(mode: str, dim: int, seconds: float, calls: int, workdir: Path) -> d
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dim", type=int, default=256)
-    parser.add_argument("--seconds", type=float, default=5.0, help="for the B = 64 throughput")
-    parser.add_argument("--calls", type=int, default=2000, help="B = 1 observes timed")
+    parser.add_argument("--seconds", type=float, default=2.0, help="for the B = 64 throughput, per round")
+    parser.add_argument("--calls", type=int, default=1000, help="B = 1 observes timed, per round")
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--tmp", type=Path, default=None, help="where the data folders go")
     args = parser.parse_args()
     print(f"litee {litee.__version__}, d = {args.dim}, ipc; {machine()}")
-    with tempfile.TemporaryDirectory(dir=args.tmp) as workdir:
-        print(f"data folders under {workdir}")
-        results = {mode: measure(mode, args.dim, args.seconds, args.calls, Path(workdir)) for mode in MODES}
+    rounds: dict[str, list[dict]] = {mode: [] for mode in MODES}
+    for _ in range(args.rounds):
+        for mode in MODES:
+            with tempfile.TemporaryDirectory(dir=args.tmp) as workdir:
+                rounds[mode].append(measure(mode, args.dim, args.seconds, args.calls, Path(workdir)))
+    results = {
+        mode: {
+            "p50": min(r["p50"] for r in runs),
+            "p99": min(r["p99"] for r in runs),
+            "rate": max(r["rate"] for r in runs),
+            "journal": max(r["journal"] for r in runs),
+        }
+        for mode, runs in rounds.items()
+    }
+    print(f"best of {args.rounds} rounds each; data folders in {args.tmp or tempfile.gettempdir()}")
     base = results["none"]
     print("\n| data folder | B = 1 p50 µs | p99 µs | p50 vs none | B = 64 embeddings/s | vs none | journal bytes |")
     print("|---|---|---|---|---|---|---|")

@@ -267,3 +267,37 @@ fn an_import_replaces_the_journal_and_a_close_removes_the_files() {
     assert_eq!(again.runs().get("r").unwrap().stats().rows, 1);
     fs::remove_dir_all(dir).unwrap();
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+    /// Whatever a crash or a bad disk leaves in a journal, the server
+    /// starts, with a state some prefix of the acknowledged records gives.
+    #[test]
+    fn any_damage_to_a_journal_leaves_a_prefix_and_never_stops_the_start(
+        cut in 0usize..4000,
+        flips in proptest::collection::vec((0usize..4000, proptest::prelude::any::<u8>()), 0..4),
+    ) {
+        let dir = scratch(&format!("damage-{cut}-{}", flips.len()));
+        let mut service = Service::new(settings(&dir, Fsync::No)).unwrap();
+        ok(&mut service, &open("a", 1));
+        let mut prefixes = vec![state(&service)];
+        for seq in 2..8 {
+            ok(&mut service, &observe("a", seq, vec![seq % 3]));
+            prefixes.push(state(&service));
+        }
+        drop(service);
+        let journal = dir.join("r.journal");
+        let mut bytes = fs::read(&journal).unwrap();
+        bytes.truncate(cut.min(bytes.len()));
+        for (at, value) in flips {
+            if let Some(byte) = bytes.get_mut(at) {
+                *byte = value;
+            }
+        }
+        fs::write(&journal, &bytes).unwrap();
+        let back = Service::new(settings(&dir, Fsync::No)).unwrap();
+        proptest::prop_assert!(prefixes.contains(&state(&back)));
+        fs::remove_dir_all(dir).unwrap();
+    }
+}

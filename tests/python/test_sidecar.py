@@ -356,6 +356,35 @@ def test_a_server_with_a_key_answers_only_signed_requests(tmp_path, monkeypatch)
         assert sum("not authenticated" in line for line in server.log) <= 2
 
 
+def test_each_key_does_what_its_role_allows(tmp_path, monkeypatch):
+    monkeypatch.delenv("LITEE_AUTH_KEY", raising=False)
+    keys = {"writer": KEY, "admin": "an-admin-key-of-thirty-two-bytes", "viewer": "a-read-only-key-of-32-bytes-too!"}
+    for name, key in keys.items():
+        (tmp_path / name).write_text(key)
+    flags = ["--auth-key-file", str(tmp_path / "writer"), "--admin-key-file", str(tmp_path / "admin")]
+    flags += ["--read-only-key-file", str(tmp_path / "viewer")]
+    with Server("--bind", f"ipc://{tmp_path}/roles.sock", *flags) as server:
+        job = litee.Bonus(D, backend=server.address, run="job", mode="ts", auth_key=keys["writer"])
+        local = litee.Bonus(D, mode="ts")
+        batch = rows(np.random.default_rng(4), 5)
+        assert same(job.observe(batch), local.observe(batch))
+        viewer = litee.Bonus.attach(server.address, "job", auth_key=keys["viewer"])
+        assert viewer.stats()["rows"] == 5
+        assert viewer.state_dict()["state"] == local.state_dict()["state"]
+        assert same(viewer.query(batch), local.query(batch))
+        for change in (lambda: viewer.observe(batch), lambda: viewer.load_state_dict(local.state_dict())):
+            with pytest.raises(litee.LiteeError, match="read-only key") as refused:
+                change()
+            assert refused.value.code == "forbidden"
+        with pytest.raises(litee.LiteeError, match="read-only key"):
+            litee.Bonus(D, backend=server.address, run="new", auth_key=keys["viewer"])
+        assert job.stats()["rows"] == 5, "nothing the viewer sent changed the run"
+        admin = litee.Bonus.attach(server.address, "job", auth_key=keys["admin"])
+        admin._engine.call("close", generation=None)  # an admin key needs no generation
+        with pytest.raises(litee.LiteeError, match="was closed"):
+            job.stats()
+
+
 def test_a_huge_finite_row_is_refused_and_the_server_serves_everyone(tmp_path):
     # Such a row once hung the server: no client got a reply and SIGTERM was ignored.
     with Server("--bind", f"ipc://{tmp_path}/litee.sock", "--data-dir", str(tmp_path / "data")) as server:
