@@ -208,6 +208,33 @@ fn a_torn_tail_is_dropped_set_aside_and_never_fatal() {
 }
 
 #[test]
+fn a_record_a_restart_with_lower_limits_refuses_is_not_answered_as_applied() {
+    let dir = scratch("lowered");
+    let mut service = Service::new(settings(&dir, Fsync::Always)).unwrap();
+    ok(&mut service, &open("a", 1));
+    ok(&mut service, &observe("a", 2, vec![0]));
+    let before_big = state(&service);
+    let big = observe("a", 3, vec![0, 1, 2]);
+    ok(&mut service, &big);
+    drop(service);
+    let lowered = Settings {
+        max_batch: 2,
+        ..settings(&dir, Fsync::Always)
+    };
+    let mut back = Service::new(lowered).unwrap();
+    assert_eq!(
+        state(&back),
+        before_big,
+        "replayed up to the refused record"
+    );
+    assert!(dir.join("r.journal.damaged").exists());
+    // Its retry is not told it was applied: it is looked at afresh.
+    let (_, retried) = send(&mut back, &big);
+    assert_eq!(retried.error.unwrap().code, "batch_too_large");
+    fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
 fn records_a_snapshot_already_holds_are_not_applied_again() {
     let dir = scratch("held");
     let mut service = Service::new(settings(&dir, Fsync::Always)).unwrap();

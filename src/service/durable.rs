@@ -101,20 +101,20 @@ impl Service {
         let mut cut = contents.damaged;
         let (mut replayed, now) = (0u64, Instant::now());
         for (record, &start) in contents.records.iter().zip(&contents.starts) {
+            let holds = self.runs.book(name).map_or(0, |b| b.journaled);
+            if record.index > holds {
+                if let Err(reason) = self.replay(name, record, holds) {
+                    cut = Some((
+                        start,
+                        format!("record {} not replayed: {reason}", record.index),
+                    ));
+                    break;
+                }
+                replayed += 1;
+            }
+            // Only a change the run holds keeps its reply for retries.
             self.replies
                 .remember(&record.client, record.seq, record.reply.clone(), now);
-            let holds = self.runs.book(name).map_or(0, |b| b.journaled);
-            if record.index <= holds {
-                continue;
-            }
-            if let Err(reason) = self.replay(name, record, holds) {
-                cut = Some((
-                    start,
-                    format!("record {} not replayed: {reason}", record.index),
-                ));
-                break;
-            }
-            replayed += 1;
         }
         if let Some((at, reason)) = cut {
             let kept = journal::cut(&path, at);
