@@ -11,7 +11,11 @@ Throughput is embeddings/s observing unit-norm random rows in batches of B
 (best of 5 windows: these machines are noisy). Latency is the round trip of
 one `observe` at B = 1, p50 and p99 over --calls calls. Two floors are
 measured next to it: a protocol `ping` to the same server, and a bare pyzmq
-DEALER/ROUTER echo between two Python processes.
+DEALER/ROUTER echo between two Python processes. Last, where one observe's
+time goes over ipc (p50 of each part, B = 1 and B = 64): the client's
+encoding and decoding timed in this process, the server's decoding, handler
+and reply encoding from a traced request's `timings`, and the transport as
+what is left of the round trip.
 
     python bench/bench_sidecar.py               # d = 256, B in {1, 16, 64}
 """
@@ -33,7 +37,8 @@ import numpy as np
 import zmq
 
 import litee
-from litee._client import encode_request
+from litee import _engine
+from litee._client import RemoteEngine, decode_arrays, encode_embeddings, encode_request
 
 ROOT = Path(__file__).resolve().parents[1]
 BINARY = ROOT / "target" / "release" / "litee-server"
@@ -135,6 +140,54 @@ def echo_latency(address: str, calls: int) -> tuple[float, float]:
     return result
 
 
+def median_us(samples: list[float]) -> float:
+    return float(np.median(samples)) * 1e6
+
+
+def where_time_goes(address: str, pool: np.ndarray, batch: int, calls: int) -> dict[str, float]:
+    """p50 of each part of one observe of `batch` rows, in µs."""
+    engine = RemoteEngine(address, f"trace-{batch}", _engine.config(pool.shape[1]))
+    rows = pool[:batch]
+    parts: dict[str, list[float]] = {name: [] for name in ("encode", "unpack", "arrays", "call")}
+    names = ("decode", "apply", "encode")
+    for name in names:
+        parts[f"server {name}"] = []
+    for i in range(calls + 100):
+        start = time.perf_counter()
+        encode_request("bench", i, "observe", run=engine.run, embeddings=encode_embeddings(rows))
+        encoded = time.perf_counter()
+        reply = engine.call("observe", embeddings=encode_embeddings(rows), trace=True)
+        called = time.perf_counter()
+        packed = msgpack.packb(reply, use_bin_type=True)
+        unpack_start = time.perf_counter()
+        msgpack.unpackb(packed, raw=False)
+        unpacked = time.perf_counter()
+        decode_arrays(reply)
+        done = time.perf_counter()
+        if i < 100:
+            continue  # warm-up
+        for name, seconds in (
+            ("encode", encoded - start),
+            ("call", called - encoded),
+            ("unpack", unpacked - unpack_start),
+            ("arrays", done - unpacked),
+        ):
+            parts[name].append(seconds)
+        for name in names:
+            parts[f"server {name}"].append(reply["timings"][name] * 1e-9)
+    p50 = {name: median_us(samples) for name, samples in parts.items()}
+    server = sum(p50[f"server {name}"] for name in names)
+    return {
+        "client: encode the request": p50["encode"],
+        "server: signature, header, retry rule, decode": p50["server decode"],
+        "server: handler (checks, engine)": p50["server apply"],
+        "server: encode the reply": p50["server encode"],
+        "client: unpack the reply, read its arrays": p50["unpack"] + p50["arrays"],
+        "transport both ways (what is left)": p50["call"] - p50["encode"] - p50["unpack"] - server,
+        "one observe in all": p50["call"] + p50["arrays"],
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dim", type=int, default=256)
@@ -178,6 +231,7 @@ def main() -> None:
             rows["bare pyzmq echo, ipc"] = echo_latency(f"ipc://{tmp}/echo.sock", args.calls)
             for what, (p50, p99) in rows.items():
                 print(f"{what:<28} {p50:>8.1f} {p99:>8.1f}")
+            breakdown = {b: where_time_goes(endpoints["ipc"], pool, b, min(args.calls, 2000)) for b in (1, 64)}
         finally:
             process.terminate()
             process.wait(30)
@@ -191,6 +245,10 @@ def main() -> None:
     print("|---|---|---|")
     for what, (p50, p99) in rows.items():
         print(f"| {what} | {p50:.1f} | {p99:.1f} |")
+    print("\n| where one observe's time goes, ipc (p50, us) | B = 1 | B = 64 |")
+    print("|---|---|---|")
+    for part in breakdown[1]:
+        print(f"| {part} | {breakdown[1][part]:.1f} | {breakdown[64][part]:.1f} |")
 
 
 if __name__ == "__main__":

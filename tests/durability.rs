@@ -41,6 +41,7 @@ fn request(client: &str, seq: u64, op: &str) -> Request {
         observed: None,
         episode_ends: None,
         generation: None,
+        trace: None,
     }
 }
 

@@ -23,6 +23,7 @@ fn request(seq: u64, op: &str) -> Request {
         observed: None,
         episode_ends: None,
         generation: None,
+        trace: None,
     }
 }
 

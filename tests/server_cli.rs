@@ -94,6 +94,7 @@ fn ping(seq: u64) -> Vec<u8> {
         observed: None,
         episode_ends: None,
         generation: None,
+        trace: None,
     })
     .unwrap()
 }

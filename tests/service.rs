@@ -20,6 +20,7 @@ fn request(seq: u64, op: &str) -> Request {
         observed: None,
         episode_ends: None,
         generation: None,
+        trace: None,
     }
 }
 
@@ -288,4 +289,30 @@ fn an_open_of_a_huge_dim_is_refused_by_its_config_before_its_bytes_are_counted()
         assert_eq!(reply.error.unwrap().code, code, "dim {dim}");
     }
     assert_eq!(service.runs().len(), 0);
+}
+
+#[test]
+fn a_traced_request_says_where_its_time_went_and_changes_nothing_else() {
+    let mut traced = service_with_a_run(Settings::default());
+    let mut plain = service_with_a_run(Settings::default());
+    let rows = [1.0, 0.0, 0.0, 0.5, 1.0, 0.0];
+    let request = |trace| Request {
+        embeddings: Some(Embeddings::from_f64(&rows, 3)),
+        env_ids: Some(vec![0, 1]),
+        trace,
+        ..request(2, "observe")
+    };
+    let with: Reply = decode(&traced.handle(&encode(&request(Some(true))).unwrap())).unwrap();
+    let without: Reply = decode(&plain.handle(&encode(&request(None)).unwrap())).unwrap();
+    let timings = with.timings.clone().expect("timings");
+    assert!(timings.apply > 0, "{timings:?}");
+    assert_eq!(without.timings, None);
+    assert_eq!(
+        Reply {
+            timings: None,
+            ..with
+        },
+        without
+    );
+    assert_eq!(state(&traced), state(&plain));
 }

@@ -49,10 +49,14 @@ def encode_flags(flags: np.ndarray | None) -> dict[str, Any] | None:
     return {"shape": list(flags.shape), "data": np.ascontiguousarray(flags, dtype=np.uint8).tobytes()}
 
 
+# A request's fields after its header, in the order the protocol writes them.
+FIELD_ORDER = ("run", "config", "embeddings", "env_ids", "state", "observed", "episode_ends", "generation", "trace")
+
+
 def encode_request(client: str, seq: int, op: str, **fields: Any) -> bytes:
     """One request's bytes: the header, then the op's fields in the protocol's order."""
     message: dict[str, Any] = {"v": PROTOCOL_VERSION, "client": client, "seq": seq, "op": op}
-    for name in ("run", "config", "embeddings", "env_ids", "state", "observed", "episode_ends", "generation"):
+    for name in FIELD_ORDER:
         if fields.get(name) is not None:
             message[name] = fields[name]
     return msgpack.packb(message, use_bin_type=True)

@@ -26,7 +26,7 @@ use crate::journal::{Fsync, Journal};
 use crate::runs::{Limits, Runs};
 use crate::snapshot;
 use protocol::{
-    decode, encode, Header, Op, Reply, Request, RequestHead, WireMemory, PROTOCOL_VERSION,
+    decode, encode, Header, Op, Reply, Request, RequestHead, Timings, WireMemory, PROTOCOL_VERSION,
 };
 
 /// The most a request grows when decoded: a one-byte MessagePack integer
@@ -223,6 +223,7 @@ impl Service {
     /// [`Service::handle_signed`] with the clock read as `now` (the tests'
     /// fixed time).
     pub fn handle_at(&mut self, body: &[u8], auth: Option<&[u8]>, now: SystemTime) -> Vec<u8> {
+        let arrived = Instant::now();
         let mut role = auth::Role::ReadWrite;
         if !self.settings.auth_keys.is_empty() {
             let window = self.settings.replay.keep_for;
@@ -281,11 +282,18 @@ impl Service {
             });
         }
         let journaled = op.journaled().then_some(request.run.as_deref()).flatten();
+        let decoded = Instant::now();
         let reply = match self.apply(op, &request) {
-            Ok(reply) => match journaled {
-                Some(run) => self.journal(run, &client, seq, body, encode_reply(&reply)),
-                None => encode_reply(&reply),
-            },
+            Ok(reply) => {
+                let bytes = match request.trace {
+                    Some(true) => traced(reply, arrived, decoded),
+                    _ => encode_reply(&reply),
+                };
+                match journaled {
+                    Some(run) => self.journal(run, &client, seq, body, bytes),
+                    None => bytes,
+                }
+            }
             Err(r) => {
                 debug!(client = %quoted(&client), seq, op = %request.op, code = r.code(), "refused");
                 refuse(r)
@@ -385,6 +393,20 @@ impl Service {
     pub fn runs(&self) -> &Runs {
         &self.runs
     }
+}
+
+/// The bytes of `reply` with its `timings`: decoding from `arrived` to
+/// `decoded`, the handler from then to now, and one encoding of the reply.
+fn traced(mut reply: Reply, arrived: Instant, decoded: Instant) -> Vec<u8> {
+    let applied = Instant::now();
+    std::hint::black_box(encode_reply(&reply));
+    let nanos = |d: Duration| d.as_nanos() as u64;
+    reply.timings = Some(Timings {
+        decode: nanos(decoded - arrived),
+        apply: nanos(applied - decoded),
+        encode: nanos(applied.elapsed()),
+    });
+    encode_reply(&reply)
 }
 
 /// The client id and seq of a request whose header decoded, or why not.

@@ -50,6 +50,10 @@ pub struct Request {
     /// reply): the request is refused if the run is now another one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub generation: Option<u64>,
+    /// Whether the reply should say where the request's time went
+    /// (`timings`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace: Option<bool>,
 }
 
 /// A request without its bulk fields (`embeddings`, `env_ids`, `state`),
@@ -74,6 +78,9 @@ pub struct RequestHead {
     /// The generation the client attached to.
     #[serde(default)]
     pub generation: Option<u64>,
+    /// Whether the reply should carry `timings`.
+    #[serde(default)]
+    pub trace: Option<bool>,
 }
 
 impl From<RequestHead> for Request {
@@ -91,6 +98,7 @@ impl From<RequestHead> for Request {
             observed: None,
             episode_ends: None,
             generation: head.generation,
+            trace: head.trace,
         }
     }
 }
@@ -484,6 +492,24 @@ pub struct Reply {
     /// `open`, `import_state`: the run's generation, for later requests to name.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub generation: Option<u64>,
+    /// A traced request's time inside the server.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timings: Option<Timings>,
+}
+
+/// Where a traced request's time went inside the server, in nanoseconds:
+/// what a client can subtract from its round trip to see the transport's
+/// share. A data folder's journal write, after the reply is encoded, is
+/// not in it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Timings {
+    /// From the request's arrival to its fields decoded: the signature,
+    /// the header, the retry rule, the decoding.
+    pub decode: u64,
+    /// The op's handler: checks and the engine.
+    pub apply: u64,
+    /// Encoding the reply (timed on an encoding without this field).
+    pub encode: u64,
 }
 
 /// The server's memory budget on the wire.
