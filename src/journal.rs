@@ -258,14 +258,7 @@ fn record_at(bytes: &[u8], at: usize) -> Result<(Record, usize), &'static str> {
 /// copying what is cut to `<path>.damaged` (or `.damaged.N`) first.
 pub fn cut(path: &Path, len: u64) -> io::Result<PathBuf> {
     let bytes = fs::read(path)?;
-    let base = path.as_os_str().to_string_lossy().into_owned();
-    let kept = (0..1000)
-        .map(|n| match n {
-            0 => PathBuf::from(format!("{base}.damaged")),
-            n => PathBuf::from(format!("{base}.damaged.{n}")),
-        })
-        .find(|candidate| fs::symlink_metadata(candidate).is_err())
-        .ok_or_else(|| io::Error::other(format!("1000 files named {base}.damaged.* already")))?;
+    let kept = crate::snapshot::free_name(path, "damaged")?;
     fs::OpenOptions::new()
         .write(true)
         .create_new(true)

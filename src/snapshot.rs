@@ -180,16 +180,22 @@ pub fn write_file(dir: &Path, file: &str, bytes: &[u8]) -> io::Result<PathBuf> {
 /// first free `N`, so an earlier file set aside is never replaced; returns
 /// the new path.
 pub fn set_aside(path: &Path, suffix: &str) -> io::Result<PathBuf> {
+    let free = free_name(path, suffix)?;
+    fs::rename(path, &free)?;
+    Ok(free)
+}
+
+/// The first of `<path>.<suffix>`, `<path>.<suffix>.1`, ... that nothing
+/// has taken.
+pub fn free_name(path: &Path, suffix: &str) -> io::Result<PathBuf> {
     let base = path.as_os_str().to_string_lossy().into_owned();
-    let free = (0..1000)
+    (0..1000)
         .map(|n| match n {
             0 => PathBuf::from(format!("{base}.{suffix}")),
             n => PathBuf::from(format!("{base}.{suffix}.{n}")),
         })
         .find(|candidate| fs::symlink_metadata(candidate).is_err())
-        .ok_or_else(|| io::Error::other(format!("1000 files named {base}.{suffix}.* already")))?;
-    fs::rename(path, &free)?;
-    Ok(free)
+        .ok_or_else(|| io::Error::other(format!("1000 files named {base}.{suffix}.* already")))
 }
 
 /// The bytes of a file in the data folder, refusing anything but a regular file: a

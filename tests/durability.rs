@@ -29,19 +29,8 @@ fn settings(dir: &Path, fsync: Fsync) -> Settings {
 
 fn request(client: &str, seq: u64, op: &str) -> Request {
     Request {
-        v: 1,
-        client: client.into(),
-        seq,
-        op: op.into(),
         run: Some("r".into()),
-        config: None,
-        embeddings: None,
-        env_ids: None,
-        state: None,
-        observed: None,
-        episode_ends: None,
-        generation: None,
-        trace: None,
+        ..Request::new(client, seq, op)
     }
 }
 

@@ -11,19 +11,8 @@ use litee::Config;
 
 fn request(seq: u64, op: &str) -> Request {
     Request {
-        v: 1,
-        client: "owner".into(),
-        seq,
-        op: op.into(),
         run: Some("r".into()),
-        config: None,
-        embeddings: None,
-        env_ids: None,
-        state: None,
-        observed: None,
-        episode_ends: None,
-        generation: None,
-        trace: None,
+        ..Request::new("owner", seq, op)
     }
 }
 

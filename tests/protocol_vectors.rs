@@ -10,9 +10,7 @@
 
 use std::path::{Path, PathBuf};
 
-use litee::service::protocol::{
-    decode, encode, Embeddings, Reply, Request, WireConfig, WireFlags, PROTOCOL_VERSION,
-};
+use litee::service::protocol::{decode, encode, Embeddings, Reply, Request, WireConfig, WireFlags};
 use litee::service::{auth, Service, Settings};
 use litee::{Config, Engine};
 use serde_bytes::ByteBuf;
@@ -105,19 +103,8 @@ const VECTOR_TIME_MS: u64 = 1_800_000_000_000;
 
 fn request(client: &str, seq: u64, op: &str) -> Request {
     Request {
-        v: PROTOCOL_VERSION,
-        client: client.into(),
-        seq,
-        op: op.into(),
         run: Some("demo".into()),
-        config: None,
-        embeddings: None,
-        env_ids: None,
-        state: None,
-        observed: None,
-        episode_ends: None,
-        generation: None,
-        trace: None,
+        ..Request::new(client, seq, op)
     }
 }
 

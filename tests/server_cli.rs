@@ -81,22 +81,7 @@ fn answers_a_ping_over_tcp_and_stops_on_sigterm() {
 }
 
 fn ping(seq: u64) -> Vec<u8> {
-    encode(&Request {
-        v: 1,
-        client: "rust".into(),
-        seq,
-        op: "ping".into(),
-        run: None,
-        config: None,
-        embeddings: None,
-        env_ids: None,
-        state: None,
-        observed: None,
-        episode_ends: None,
-        generation: None,
-        trace: None,
-    })
-    .unwrap()
+    encode(&Request::new("rust", seq, "ping")).unwrap()
 }
 
 #[test]

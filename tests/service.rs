@@ -8,19 +8,8 @@ use proptest::prelude::*;
 
 fn request(seq: u64, op: &str) -> Request {
     Request {
-        v: 1,
-        client: "t".into(),
-        seq,
-        op: op.into(),
         run: Some("r".into()),
-        config: None,
-        embeddings: None,
-        env_ids: None,
-        state: None,
-        observed: None,
-        episode_ends: None,
-        generation: None,
-        trace: None,
+        ..Request::new("t", seq, op)
     }
 }
 

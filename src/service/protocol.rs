@@ -56,6 +56,28 @@ pub struct Request {
     pub trace: Option<bool>,
 }
 
+impl Request {
+    /// A request of `op` from `client`, numbered `seq`, with every
+    /// optional field absent, to fill in with struct update syntax.
+    pub fn new(client: impl Into<String>, seq: u64, op: impl Into<String>) -> Self {
+        Request {
+            v: PROTOCOL_VERSION,
+            client: client.into(),
+            seq,
+            op: op.into(),
+            run: None,
+            config: None,
+            embeddings: None,
+            env_ids: None,
+            state: None,
+            observed: None,
+            episode_ends: None,
+            generation: None,
+            trace: None,
+        }
+    }
+}
+
 /// A request without its bulk fields (`embeddings`, `env_ids`, `state`),
 /// which MessagePack lets a decoder skip without building them: how a
 /// request is read before its op says whether it needs them.
@@ -87,18 +109,11 @@ impl From<RequestHead> for Request {
     fn from(head: RequestHead) -> Self {
         Request {
             v: head.v,
-            client: head.client,
-            seq: head.seq,
-            op: head.op,
             run: head.run,
             config: head.config,
-            embeddings: None,
-            env_ids: None,
-            state: None,
-            observed: None,
-            episode_ends: None,
             generation: head.generation,
             trace: head.trace,
+            ..Request::new(head.client, head.seq, head.op)
         }
     }
 }
