@@ -100,8 +100,9 @@ pub struct Settings {
     pub fsync: Fsync,
     /// Periodic snapshots.
     pub snapshot_every: SnapshotEvery,
-    /// Keys a request may be signed with (at most [`auth::MAX_KEYS`]);
-    /// empty: requests need no signature. A signature's time must be within
+    /// Keys a request may be signed with, each with its role (at most
+    /// [`auth::MAX_KEYS`] per role); empty: requests need no signature and
+    /// are read-write. A signature's time must be within
     /// `replay.keep_for` of the server's clock.
     pub auth_keys: Vec<auth::Key>,
 }
