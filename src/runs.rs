@@ -74,6 +74,10 @@ pub enum RunError {
         /// The config asked for.
         requested: Box<Config>,
     },
+    /// The run's engine is out computing a batch (the transport holds a
+    /// busy run's requests back, so a client never sees this).
+    #[error("run {} is computing a batch", quoted(.0))]
+    Busy(String),
     /// The engine refused the request.
     #[error(transparent)]
     Engine(#[from] Error),
@@ -88,6 +92,7 @@ impl RunError {
             RunError::TooManyRuns(_) => "too_many_runs",
             RunError::DimTooLarge { .. } => "dim_too_large",
             RunError::ConfigMismatch { .. } => "config_mismatch",
+            RunError::Busy(_) => "run_busy",
             RunError::Engine(e) => e.code(),
         }
     }
@@ -154,9 +159,39 @@ impl Book {
     }
 }
 
+/// Where a run's engine is: here, or out on a worker computing a batch.
+#[derive(Debug)]
+enum Held {
+    Here(Box<Engine>),
+    /// What the run reports while its engine is out.
+    Out(Summary),
+}
+
+/// A run's config, row count and bytes, as reported while its engine is
+/// out; the bytes include those its batch may add.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// The run's config.
+    pub config: Config,
+    /// Rows observed.
+    pub rows: u64,
+    /// The most bytes its state holds.
+    pub bytes: u64,
+}
+
+impl Summary {
+    fn of(engine: &Engine) -> Self {
+        Summary {
+            config: engine.config().clone(),
+            rows: engine.stats().rows,
+            bytes: engine.bytes(),
+        }
+    }
+}
+
 #[derive(Debug)]
 struct Run {
-    engine: Engine,
+    engine: Held,
     book: Book,
 }
 
@@ -187,7 +222,8 @@ impl Runs {
         if !valid_run_name(name) {
             return Err(RunError::BadName(name.to_string()));
         }
-        if let Some(existing) = self.runs.get(name).map(|run| &run.engine) {
+        if self.runs.contains_key(name) {
+            let existing = self.get(name)?;
             if *existing.config() == config {
                 return Ok(Opened::Attached);
             }
@@ -202,7 +238,7 @@ impl Runs {
         self.runs.insert(
             name.to_string(),
             Run {
-                engine,
+                engine: Held::Here(Box::new(engine)),
                 book: Book::unsaved(0, lineage),
             },
         );
@@ -218,6 +254,7 @@ impl Runs {
         if !self.runs.contains_key(name) {
             self.check_room(engine.config())?;
         }
+        let engine = Held::Here(Box::new(engine));
         self.runs.insert(name.to_string(), Run { engine, book });
         Ok(())
     }
@@ -260,14 +297,64 @@ impl Runs {
 
     /// Run `name`.
     pub fn get(&self, name: &str) -> Result<&Engine, RunError> {
-        self.run(name).map(|run| &run.engine)
+        match &self.run(name)?.engine {
+            Held::Here(engine) => Ok(engine),
+            Held::Out(_) => Err(RunError::Busy(name.to_string())),
+        }
     }
 
     /// Run `name`, to update: from now on it counts as changed.
     pub fn get_mut(&mut self, name: &str) -> Result<&mut Engine, RunError> {
         let run = self.run_mut(name)?;
+        match &mut run.engine {
+            Held::Here(engine) => {
+                run.book.dirty = true;
+                Ok(engine)
+            }
+            Held::Out(_) => Err(RunError::Busy(name.to_string())),
+        }
+    }
+
+    /// Run `name`'s config, rows and bytes, whether its engine is here or out.
+    pub fn summary(&self, name: &str) -> Result<Summary, RunError> {
+        Ok(match &self.run(name)?.engine {
+            Held::Here(engine) => Summary::of(engine),
+            Held::Out(summary) => summary.clone(),
+        })
+    }
+
+    /// Takes run `name`'s engine out to update it elsewhere, counting
+    /// `grows` more bytes for it until it is back; the run counts as changed.
+    /// Until [`Runs::check_in`], the run answers only [`Runs::summary`] and
+    /// [`Runs::book`].
+    pub fn check_out(&mut self, name: &str, grows: u64) -> Result<Engine, RunError> {
+        let run = self.run_mut(name)?;
+        let mut summary = match &run.engine {
+            Held::Here(engine) => Summary::of(engine),
+            Held::Out(_) => return Err(RunError::Busy(name.to_string())),
+        };
+        summary.bytes = summary.bytes.saturating_add(grows);
         run.book.dirty = true;
-        Ok(&mut run.engine)
+        match std::mem::replace(&mut run.engine, Held::Out(summary)) {
+            Held::Here(engine) => Ok(*engine),
+            out @ Held::Out(_) => {
+                run.engine = out;
+                Err(RunError::Busy(name.to_string()))
+            }
+        }
+    }
+
+    /// Puts back the engine of run `name` that [`Runs::check_out`] took.
+    pub fn check_in(&mut self, name: &str, engine: Engine) -> Result<(), RunError> {
+        self.run_mut(name)?.engine = Held::Here(Box::new(engine));
+        Ok(())
+    }
+
+    /// Whether run `name`'s engine is out.
+    pub fn is_out(&self, name: &str) -> bool {
+        self.runs
+            .get(name)
+            .is_some_and(|run| matches!(run.engine, Held::Out(_)))
     }
 
     /// Run `name`'s book.
@@ -296,21 +383,39 @@ impl Runs {
         Ok(())
     }
 
-    /// The runs changed since their last snapshot, in name order.
+    /// The runs changed since their last snapshot whose engines are here,
+    /// in name order.
     pub fn changed(&self) -> Vec<String> {
         self.runs
             .iter()
-            .filter(|(_, run)| run.book.dirty)
+            .filter(|(_, run)| run.book.dirty && matches!(run.engine, Held::Here(_)))
+            .map(|(name, _)| name.clone())
+            .collect()
+    }
+
+    /// The runs whose engines are out, in name order.
+    pub fn out(&self) -> Vec<String> {
+        self.runs
+            .iter()
+            .filter(|(_, run)| matches!(run.engine, Held::Out(_)))
             .map(|(name, _)| name.clone())
             .collect()
     }
 
     /// Removes run `name` and returns its engine.
     pub fn close(&mut self, name: &str) -> Result<Engine, RunError> {
-        self.runs
-            .remove(name)
-            .map(|run| run.engine)
-            .ok_or_else(|| RunError::UnknownRun(name.to_string()))
+        self.get(name)?;
+        match self.runs.remove(name) {
+            Some(Run {
+                engine: Held::Here(engine),
+                ..
+            }) => Ok(*engine),
+            Some(busy) => {
+                self.runs.insert(name.to_string(), busy);
+                Err(RunError::Busy(name.to_string()))
+            }
+            None => Err(RunError::UnknownRun(name.to_string())),
+        }
     }
 
     /// The runs' names, in order.

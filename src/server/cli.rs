@@ -42,6 +42,13 @@ pub struct Args {
     #[arg(long, value_name = "EVERY", value_delimiter = ',')]
     pub snapshot_every: Vec<Every>,
 
+    /// Threads that compute batches: each run's requests are still
+    /// applied in arrival order, different runs' side by side, and a large
+    /// batch on one run does not hold up another's. 1: every request on
+    /// the one request loop. Default: the cores this process may use.
+    #[arg(long, value_name = "N", value_parser = at_least_one)]
+    pub threads: Option<usize>,
+
     /// Most runs held at once.
     #[arg(long, value_name = "N", default_value_t = Limits::default().max_runs)]
     pub max_runs: usize,
@@ -114,11 +121,26 @@ pub struct Args {
     pub read_only_key_file: Vec<PathBuf>,
 }
 
+fn at_least_one(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// The environment variable that holds auth keys (comma-separated), for the
 /// server and the Python client alike.
 pub const AUTH_KEY_VARIABLE: &str = "LITEE_AUTH_KEY";
 
 impl Args {
+    /// The threads `--threads` asks for, or the cores this process may use.
+    pub fn threads(&self) -> usize {
+        self.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+        })
+    }
+
     /// The service settings these arguments ask for.
     pub fn settings(&self) -> Settings {
         let mut every = SnapshotEvery::default();

@@ -1,12 +1,15 @@
 //! The ZeroMQ transport: a ROUTER socket in front of a [`Service`].
 //!
-//! Thin by design: each message's last frame is a request, answered with a
-//! reply behind the same envelope frames, so REQ and DEALER clients both
-//! work. Requests are applied one at a time, in the order they arrive.
+//! Thin by design: one loop reads requests and answers them in the order
+//! they arrive (`dispatch`); with `--threads` above 1, large batches are
+//! computed on worker threads (`workers`), each run's in its arrival order,
+//! different runs' side by side.
 
 #[cfg(target_os = "linux")]
 pub mod accept_guard;
 pub mod cli;
+mod dispatch;
+mod workers;
 
 use std::ffi::OsString;
 use std::io::IsTerminal;
@@ -15,10 +18,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use tracing::{debug, error, info, warn};
+use tracing::{error, info, warn};
 
-use crate::service::{auth, Service};
+use crate::service::Service;
 use cli::{Args, LogFormat, LogLevel};
+use dispatch::Dispatch;
+use workers::Workers;
 
 /// The longest the loop waits for a request before looking at the stop flag
 /// and the snapshot clock again.
@@ -108,38 +113,77 @@ fn serve(args: &Args) -> Result<(), String> {
         };
         info!(endpoint = %bound, "listening");
     }
+
+    let threads = args.threads();
+    let workers = match threads {
+        0 | 1 => None,
+        n => Some(Workers::start(&context, n)?),
+    };
+    let mut dispatch = Dispatch::new(workers, settings.max_message_bytes);
     info!(
         version = env!("CARGO_PKG_VERSION"),
         runs = service.runs().len(),
         max_memory = settings.max_memory,
+        threads,
         open_files,
         accept_guard,
         signed_requests = !settings.auth_keys.is_empty(),
         "ready"
     );
 
-    // A blocking receive with a timeout wakes sooner than zmq_poll, and the
-    // timeout keeps the stop flag and the snapshot clock looked at.
     let mut timeout = POLL;
     let mut turned_away = TurnedAway::default();
     while !stop.load(Ordering::Relaxed) {
         let wait = service
             .until_tick(Instant::now())
             .map_or(POLL, |due| due.min(POLL));
-        if wait != timeout {
-            socket
-                .set_rcvtimeo(wait.as_millis().max(1) as i32)
-                .map_err(|e| format!("cannot set the receive timeout: {e}"))?;
-            timeout = wait;
-        }
-        match receive(&socket) {
-            Ok(frames) => answer(&socket, &mut service, frames),
-            Err(zmq::Error::EAGAIN) | Err(zmq::Error::EINTR) => {}
-            Err(e) => return Err(format!("receive failed: {e}")),
+        match dispatch.workers() {
+            // One thread: a blocking receive with a timeout wakes sooner
+            // than zmq_poll, and the timeout keeps the stop flag and the
+            // snapshot clock looked at.
+            None => {
+                if wait != timeout {
+                    socket
+                        .set_rcvtimeo(wait.as_millis().max(1) as i32)
+                        .map_err(|e| format!("cannot set the receive timeout: {e}"))?;
+                    timeout = wait;
+                }
+                match receive(&socket, 0) {
+                    Ok(frames) => dispatch.receive(&socket, &mut service, frames),
+                    Err(zmq::Error::EAGAIN) | Err(zmq::Error::EINTR) => {}
+                    Err(e) => return Err(format!("receive failed: {e}")),
+                }
+            }
+            Some(workers) => {
+                let mut items = [
+                    socket.as_poll_item(zmq::POLLIN),
+                    workers.wake().as_poll_item(zmq::POLLIN),
+                ];
+                match zmq::poll(&mut items, wait.as_millis().max(1) as i64) {
+                    Ok(_) | Err(zmq::Error::EINTR) => {}
+                    Err(e) => return Err(format!("poll failed: {e}")),
+                }
+                let (requests, computed) = (items[0].is_readable(), items[1].is_readable());
+                if computed {
+                    dispatch.collect(&socket, &mut service);
+                }
+                // A few at a time, so computed batches are answered soon.
+                for _ in 0..RECEIVE_AT_ONCE {
+                    if !requests {
+                        break;
+                    }
+                    match receive(&socket, zmq::DONTWAIT) {
+                        Ok(frames) => dispatch.receive(&socket, &mut service, frames),
+                        Err(zmq::Error::EAGAIN) | Err(zmq::Error::EINTR) => break,
+                        Err(e) => return Err(format!("receive failed: {e}")),
+                    }
+                }
+            }
         }
         service.tick(Instant::now());
         turned_away.log(Instant::now());
     }
+    dispatch.finish_all(&socket, &mut service);
     info!("stopping: writing snapshots");
     let (saved, failed) = service.save_changed();
     if failed > 0 {
@@ -150,6 +194,9 @@ fn serve(args: &Args) -> Result<(), String> {
     info!(saved, "stopped");
     Ok(())
 }
+
+/// Most requests read from the socket between two looks at the workers.
+const RECEIVE_AT_ONCE: usize = 64;
 
 /// Raises the soft limit on open files to the hard one and returns the limit
 /// in force. Every connection holds a file descriptor, and when accepting
@@ -243,46 +290,10 @@ fn refuse_a_taken_ipc_path(endpoint: &str) -> Result<(), String> {
 }
 
 /// One message's frames, read in place (no copies).
-fn receive(socket: &zmq::Socket) -> Result<Vec<zmq::Message>, zmq::Error> {
-    let mut frames = vec![socket.recv_msg(0)?];
+fn receive(socket: &zmq::Socket, flags: i32) -> Result<Vec<zmq::Message>, zmq::Error> {
+    let mut frames = vec![socket.recv_msg(flags)?];
     while socket.get_rcvmore()? {
         frames.push(socket.recv_msg(0)?);
     }
     Ok(frames)
-}
-
-/// Most envelope frames a request may carry: the peer's identity, REQ's
-/// empty delimiter, and a few routing frames of proxies in between.
-const MAX_ENVELOPE_FRAMES: usize = 4;
-
-/// Most bytes of envelope frames that are sent back with a reply.
-const MAX_ENVELOPE_BYTES: usize = 1024;
-
-/// Answers one message: its last frame is the request, or the auth frame
-/// after it; the frames before the request (the peer's identity, and REQ's
-/// empty delimiter) are sent back first. A longer envelope is not echoed:
-/// only the identity gets the refusal.
-fn answer(socket: &zmq::Socket, service: &mut Service, mut frames: Vec<zmq::Message>) {
-    let auth = match frames.last() {
-        Some(last) if frames.len() > 2 && auth::is_auth_frame(last) => frames.pop(),
-        _ => None,
-    };
-    let Some(body) = frames.pop() else { return };
-    if frames.is_empty() {
-        return;
-    }
-    let envelope: usize = frames.iter().map(|f| f.len()).sum();
-    let reply = if frames.len() > MAX_ENVELOPE_FRAMES || envelope > MAX_ENVELOPE_BYTES {
-        frames.truncate(1);
-        service.refuse_envelope(&body)
-    } else {
-        service.handle_signed(&body, auth.as_deref())
-    };
-    let sent = frames
-        .into_iter()
-        .try_for_each(|frame| socket.send(frame, zmq::SNDMORE))
-        .and_then(|()| socket.send(reply, 0));
-    if let Err(e) = sent {
-        debug!(error = %e, "reply not sent (peer gone)");
-    }
 }

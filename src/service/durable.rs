@@ -142,7 +142,7 @@ impl Service {
         if !op.journaled() || request.run.as_deref() != Some(name) {
             return Err(format!("a {} request for another run", request.op));
         }
-        let reply = self.apply(op, &request).map_err(|r| r.to_string())?;
+        let reply = self.apply_now(op, &request).map_err(|r| r.to_string())?;
         self.runs.next_record(name).map_err(|e| e.to_string())?;
         if encode_reply(&reply) != record.reply {
             warn!(run = %name, record = record.index, "a replayed record's reply differs from the one sent");
@@ -246,8 +246,13 @@ impl Service {
         Ok(Lineage { generation, origin })
     }
 
-    /// Snapshots run `name` when `--snapshot-every ...rows` says one is due.
+    /// Snapshots run `name` when `--snapshot-every ...rows` says one is
+    /// due, or a snapshot passed it over while its engine was out.
     pub(super) fn snapshot_if_due(&mut self, name: &str) {
+        if self.deferred.remove(name) {
+            let _ = self.save(name);
+            return;
+        }
         let (Some(every), Ok(engine), Ok(book)) = (
             self.settings.snapshot_every.rows,
             self.runs.get(name),
@@ -324,6 +329,7 @@ impl Service {
         if self.settings.data_dir.is_none() {
             return (0, 0);
         }
+        self.defer_out_runs();
         let changed = self.runs.changed();
         let written: Vec<String> = changed
             .into_iter()
@@ -334,10 +340,17 @@ impl Service {
         (written.len(), failed)
     }
 
+    /// Marks the runs whose engines are out to be snapshotted when back
+    /// (a snapshot of every changed run passes over them).
+    pub(super) fn defer_out_runs(&mut self) {
+        self.deferred.extend(self.runs.out());
+    }
+
     /// Forgets run `name`'s files: its snapshot first, so that a crash
     /// between the two leaves a stray journal (set aside at start), never a
     /// snapshot without the changes after it.
     pub(super) fn remove_files(&mut self, name: &str) {
+        self.deferred.remove(name);
         let Some(dir) = &self.settings.data_dir else {
             return;
         };

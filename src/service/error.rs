@@ -158,6 +158,18 @@ pub enum Refusal {
         /// `--max-memory`.
         budget: u64,
     },
+    /// Too many requests wait for a run's batch in progress.
+    #[error("{waiting} requests already wait for run {}'s batch in progress (at most {limit}, {limit_bytes} bytes in all); retry shortly", quoted(.run))]
+    Busy {
+        /// The run.
+        run: String,
+        /// Requests waiting for it.
+        waiting: usize,
+        /// Most requests that may wait for one run.
+        limit: usize,
+        /// Most bytes of requests that may wait, over all runs.
+        limit_bytes: usize,
+    },
     /// A refusal about runs.
     #[error(transparent)]
     Run(#[from] RunError),
@@ -192,6 +204,7 @@ impl Refusal {
             Refusal::SnapshotFailed { .. } => "snapshot_failed",
             Refusal::NotDurable(_) => "not_durable",
             Refusal::OutOfMemory { .. } => "out_of_memory",
+            Refusal::Busy { .. } => "busy",
             Refusal::Run(e) => e.code(),
         }
     }

@@ -6,9 +6,10 @@ use tracing::info;
 
 use super::auth::Role;
 use super::protocol::{f64_bytes, Op, Reply, Request, RunInfo, WireConfig, WireFlags};
+use super::work::{Batch, Job, Step};
 use super::{Refusal, Service, STATE_COPIES};
 use crate::config::Scope;
-use crate::engine::{rollout_sides, Bonuses, Engine, FlagsBuf, Rollout};
+use crate::engine::{rollout_sides, Bonuses, Engine};
 use crate::error::quoted;
 use crate::runs::{Book, Lineage, Opened, Origin, RunError};
 use crate::snapshot;
@@ -25,15 +26,28 @@ fn ping(reply: &mut Reply) {
 }
 
 impl Service {
-    /// Applies a decoded request; on a refusal nothing changed.
-    pub(super) fn apply(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
+    /// Applies a decoded request, computing its batch here if it has one;
+    /// on a refusal nothing changed.
+    pub(super) fn apply_now(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
+        match self.apply(op, request)? {
+            Step::Reply(reply) => Ok(reply),
+            Step::Compute(mut job) => {
+                let result = job.compute();
+                self.check_in(job, result, request.seq)
+            }
+        }
+    }
+
+    /// Applies a decoded request, or checks its batch and takes its run's
+    /// engine out to compute it; on a refusal nothing changed.
+    pub(super) fn apply(&mut self, op: Op, request: &Request) -> Result<Step, Refusal> {
         let mut reply = Reply::ok(request.seq);
         let reply_to = &mut reply;
         match op {
             Op::Ping => ping(reply_to),
             Op::Open => self.open(request, reply_to)?,
-            Op::Observe | Op::Query => self.bonuses(op, request, reply_to)?,
-            Op::ObserveRollout => self.rollout(request, reply_to)?,
+            Op::Observe | Op::Query => return self.bonuses(op, request).map(Step::Compute),
+            Op::ObserveRollout => return self.rollout(request).map(Step::Compute),
             Op::EndEpisodes => self.end_episodes(request, reply_to)?,
             Op::Stats => self.stats(request, reply_to)?,
             Op::Snapshot => self.snapshot(request, reply_to)?,
@@ -42,7 +56,7 @@ impl Service {
             Op::Close => self.close(request, reply_to)?,
             Op::ListRuns => self.list_runs(reply_to),
         }
-        Ok(reply)
+        Ok(Step::Reply(reply))
     }
 
     /// Whether a request signed as `role` may be applied to the run it
@@ -104,14 +118,16 @@ impl Service {
             .runs
             .names()
             .filter_map(|name| {
-                let engine = self.runs.get(name).ok()?;
+                // A run computing a batch reports its state before it.
+                let summary = self.runs.summary(name).ok()?;
+                let book = self.runs.book(name).ok()?;
                 Some(RunInfo {
                     name: name.to_string(),
-                    config: WireConfig::from_config(engine.config()),
-                    rows: engine.stats().rows,
-                    batches: self.runs.book(name).ok()?.batches,
-                    bytes: engine.bytes(),
-                    generation: self.runs.book(name).ok()?.lineage.generation,
+                    config: WireConfig::from_config(&summary.config),
+                    rows: summary.rows,
+                    batches: book.batches,
+                    bytes: summary.bytes,
+                    generation: book.lineage.generation,
                 })
             })
             .collect();
@@ -167,8 +183,8 @@ impl Service {
         Ok(())
     }
 
-    /// `observe` and `query`: a batch's bonuses.
-    fn bonuses(&mut self, op: Op, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+    /// `observe` and `query`: a batch's bonuses, to compute.
+    fn bonuses(&mut self, op: Op, request: &Request) -> Result<Job, Refusal> {
         let name = run_name(request)?;
         let embeddings = field(&request.embeddings, "embeddings")?;
         let (count, dim) = embeddings.shape_checked().map_err(Refusal::BadEmbeddings)?;
@@ -182,20 +198,36 @@ impl Service {
         let need = self.check_batch(name, count, dim, use_)?;
         self.reserve(need, format!("a batch of {count} rows"))?;
         let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
-        let engine = self.runs.get_mut(name)?;
-        let out = if update {
-            engine.observe(&rows, ids)?
-        } else {
-            engine.query(&rows, ids)?
+        let batch = Batch::Rows {
+            update,
+            rows,
+            env_ids: request.env_ids.clone(),
         };
-        if update {
-            self.observed(name)?;
-        }
-        self.fill(name, reply, out)
+        self.check_out(name, batch, count, dim, need)
     }
 
-    /// `observe_rollout`: a whole rollout's bonuses, as if stepped through.
-    fn rollout(&mut self, request: &Request, reply: &mut Reply) -> Result<(), Refusal> {
+    /// Takes run `name`'s engine out with its checked `batch` of `count`
+    /// rows of length `dim`, counting the `need` bytes it may add.
+    fn check_out(
+        &mut self,
+        name: &str,
+        batch: Batch,
+        count: usize,
+        dim: usize,
+        need: u64,
+    ) -> Result<Job, Refusal> {
+        let engine = self.runs.check_out(name, need)?;
+        Ok(Job {
+            run: name.to_string(),
+            engine,
+            batch,
+            work: (count as u64).saturating_mul((dim * dim) as u64),
+        })
+    }
+
+    /// `observe_rollout`: a whole rollout's bonuses, as if stepped through,
+    /// to compute.
+    fn rollout(&mut self, request: &Request) -> Result<Job, Refusal> {
         let name = run_name(request)?;
         let embeddings = field(&request.embeddings, "embeddings")?;
         let shape = embeddings
@@ -220,18 +252,14 @@ impl Service {
         let read = |flags: &Option<WireFlags>, name: &str| {
             flags.as_ref().map(|f| f.to_flags(name)).transpose()
         };
-        let observed = read(&request.observed, "observed")?;
-        let episode_ends = read(&request.episode_ends, "episode_ends")?;
-        let rollout = Rollout {
-            shape: &[steps, envs, dim],
-            rows: &rows,
-            observed: observed.as_ref().map(FlagsBuf::as_flags),
-            episode_ends: episode_ends.as_ref().map(FlagsBuf::as_flags),
-            env_ids: request.env_ids.as_deref(),
+        let batch = Batch::Rollout {
+            shape: [steps, envs, dim],
+            rows,
+            observed: read(&request.observed, "observed")?,
+            episode_ends: read(&request.episode_ends, "episode_ends")?,
+            env_ids: request.env_ids.clone(),
         };
-        let out = self.runs.get_mut(name)?.observe_rollout(&rollout)?;
-        self.observed(name)?;
-        self.fill(name, reply, out)
+        self.check_out(name, batch, count, dim, need)
     }
 
     /// The checks every batch passes before it is decoded: the run, its
@@ -293,13 +321,8 @@ impl Service {
         Ok(())
     }
 
-    /// Book-keeping after run `name` observed a batch.
-    fn observed(&mut self, name: &str) -> Result<(), Refusal> {
-        Ok(self.runs.count_batch(name)?)
-    }
-
     /// A reply's per-row arrays and the run's row count.
-    fn fill(&mut self, name: &str, reply: &mut Reply, out: Bonuses) -> Result<(), Refusal> {
+    pub(super) fn fill(&self, name: &str, reply: &mut Reply, out: Bonuses) -> Result<(), Refusal> {
         reply.variance = Some(ByteBuf::from(f64_bytes(&out.variance)));
         reply.bonus = Some(ByteBuf::from(f64_bytes(&out.bonus)));
         reply.reward = Some(ByteBuf::from(f64_bytes(&out.reward)));
@@ -311,10 +334,14 @@ impl Service {
         if self.settings.data_dir.is_none() {
             return Err(Refusal::NoDataDir);
         }
-        // Without a run, only the runs changed since their last snapshot.
+        // Without a run, only the runs changed since their last snapshot
+        // (those computing a batch, once it is done).
         let names: Vec<String> = match &request.run {
             Some(name) => vec![self.runs.get(name).map(|_| name.clone())?],
-            None => self.runs.changed(),
+            None => {
+                self.defer_out_runs();
+                self.runs.changed()
+            }
         };
         // One run failing (a full disk) does not stop the others.
         let mut failed = Vec::new();

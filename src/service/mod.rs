@@ -8,10 +8,12 @@ mod error;
 mod handlers;
 pub mod protocol;
 pub mod replay;
+mod work;
 
 pub use error::Refusal;
+pub use work::{Computed, Pending};
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -20,7 +22,6 @@ use std::time::{Duration, Instant, SystemTime};
 
 use tracing::{debug, error, warn};
 
-use crate::engine::Engine;
 use crate::error::quoted;
 use crate::journal::{Fsync, Journal};
 use crate::runs::{Limits, Runs};
@@ -28,6 +29,16 @@ use crate::snapshot;
 use protocol::{
     decode, encode, Header, Op, Reply, Request, RequestHead, Timings, WireMemory, PROTOCOL_VERSION,
 };
+use work::{Context, Step};
+
+/// What [`Service::start`] made of a request.
+#[derive(Debug)]
+pub enum Handled {
+    /// Its reply's bytes.
+    Reply(Vec<u8>),
+    /// Its batch, to compute and give to [`Service::finish`].
+    Pending(Box<Pending>),
+}
 
 /// The most a request grows when decoded: a one-byte MessagePack integer
 /// becomes an eight-byte `u64`.
@@ -143,6 +154,9 @@ pub struct Service {
     syncing: Arc<AtomicBool>,
     /// The generation the next run made will have.
     next_generation: u64,
+    /// Changed runs a snapshot passed over because their engine was out
+    /// computing a batch: snapshotted as soon as it is back.
+    deferred: BTreeSet<String>,
     failures: AuthFailures,
 }
 
@@ -183,6 +197,7 @@ impl Service {
             runs: Runs::new(settings.limits),
             replies: ReplayCache::new(settings.replay),
             journals: BTreeMap::new(),
+            deferred: BTreeSet::new(),
             last_periodic: Instant::now(),
             last_sync: Instant::now(),
             syncing: Arc::new(AtomicBool::new(false)),
@@ -224,6 +239,21 @@ impl Service {
     /// [`Service::handle_signed`] with the clock read as `now` (the tests'
     /// fixed time).
     pub fn handle_at(&mut self, body: &[u8], auth: Option<&[u8]>, now: SystemTime) -> Vec<u8> {
+        match self.start_at(body, auth, now) {
+            Handled::Reply(reply) => reply,
+            Handled::Pending(pending) => self.finish(pending.compute()),
+        }
+    }
+
+    /// Answers one encoded request, or, for a batch, checks it and hands
+    /// it back to be computed (anywhere) and given to [`Service::finish`].
+    /// Until then, the run must get no other request: the caller holds
+    /// them back (see [`Service::run_named`]).
+    pub fn start(&mut self, body: &[u8], auth: Option<&[u8]>) -> Handled {
+        self.start_at(body, auth, SystemTime::now())
+    }
+
+    fn start_at(&mut self, body: &[u8], auth: Option<&[u8]>, now: SystemTime) -> Handled {
         let arrived = Instant::now();
         let mut role = auth::Role::ReadWrite;
         if !self.settings.auth_keys.is_empty() {
@@ -235,13 +265,18 @@ impl Service {
                     // The seq, read leniently, only lets the client match the refusal.
                     let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
                     let refusal = Refusal::Unauthenticated(failure.to_string());
-                    return encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()));
+                    return Handled::Reply(encode_reply(&Reply::error(
+                        seq,
+                        refusal.code(),
+                        refusal.to_string(),
+                    )));
                 }
             }
         }
         let header: Result<Header, String> = decode(body);
         let seq = header.as_ref().ok().and_then(|h| h.seq);
-        let refuse = |r: Refusal| encode_reply(&Reply::error(seq, r.code(), r.to_string()));
+        let refuse =
+            |r: Refusal| Handled::Reply(encode_reply(&Reply::error(seq, r.code(), r.to_string())));
         if body.len() > self.settings.max_message_bytes {
             return refuse(Refusal::MessageTooLarge {
                 size: body.len(),
@@ -252,11 +287,11 @@ impl Service {
             Ok(identity) => identity,
             Err(r) => return refuse(r),
         };
-        let now = Instant::now();
-        match self.replies.lookup(&client, seq, now) {
+        let heard = Instant::now();
+        match self.replies.lookup(&client, seq, heard) {
             Lookup::Replay(reply) => {
                 debug!(client = %quoted(&client), seq, "retry answered with its first reply");
-                return reply.to_vec();
+                return Handled::Reply(reply.to_vec());
             }
             Lookup::Stale(latest) => return refuse(Refusal::StaleSeq { seq, latest }),
             Lookup::New => {}
@@ -272,7 +307,7 @@ impl Service {
             && !self.replies.make_room(
                 &client,
                 reply_estimate(&request, self.settings.max_batch),
-                now,
+                heard,
             )
         {
             let limits = self.settings.replay;
@@ -282,32 +317,76 @@ impl Service {
                 keep_for: limits.keep_for.as_secs(),
             });
         }
-        let journaled = op.journaled().then_some(request.run.as_deref()).flatten();
-        let decoded = Instant::now();
-        let reply = match self.apply(op, &request) {
+        let context = Context {
+            client,
+            seq,
+            op,
+            run: request.run.clone(),
+            body: Vec::new(),
+            trace: request.trace == Some(true),
+            arrived,
+            decoded: Instant::now(),
+            heard,
+        };
+        match self.apply(op, &request) {
+            Ok(Step::Compute(job)) => {
+                // Kept for its journal record, if it gets one.
+                let journaled = op.journaled() && self.settings.data_dir.is_some();
+                let body = if journaled { body.to_vec() } else { Vec::new() };
+                Handled::Pending(Box::new(Pending {
+                    job,
+                    context: Context { body, ..context },
+                }))
+            }
+            Ok(Step::Reply(reply)) => Handled::Reply(self.conclude(context, body, Ok(reply))),
+            Err(r) => Handled::Reply(self.conclude(context, body, Err(r))),
+        }
+    }
+
+    /// The reply to a request the handlers applied or refused: journaled
+    /// when it changed a run, and kept for retries.
+    fn conclude(
+        &mut self,
+        context: Context,
+        body: &[u8],
+        result: Result<Reply, Refusal>,
+    ) -> Vec<u8> {
+        let Context {
+            client, seq, op, ..
+        } = &context;
+        let journaled = op.journaled().then_some(context.run.as_deref()).flatten();
+        let reply = match result {
             Ok(reply) => {
-                let bytes = match request.trace {
-                    Some(true) => traced(reply, arrived, decoded),
-                    _ => encode_reply(&reply),
+                let bytes = if context.trace {
+                    traced(reply, context.arrived, context.decoded)
+                } else {
+                    encode_reply(&reply)
                 };
                 match journaled {
-                    Some(run) => self.journal(run, &client, seq, body, bytes),
+                    Some(run) => self.journal(run, client, *seq, body, bytes),
                     None => bytes,
                 }
             }
             Err(r) => {
-                debug!(client = %quoted(&client), seq, op = %request.op, code = r.code(), "refused");
-                refuse(r)
+                debug!(client = %quoted(client), seq, op = op.name(), code = r.code(), "refused");
+                encode_reply(&Reply::error(Some(*seq), r.code(), r.to_string()))
             }
         };
         if op.replays() {
-            self.replies.record(&client, seq, reply.clone(), now);
+            self.replies
+                .record(client, *seq, reply.clone(), context.heard);
         }
         // After the retry entry: a snapshot clears the journal that held it.
         if let Some(run) = journaled {
             self.snapshot_if_due(run);
         }
         reply
+    }
+
+    /// The run a request names, read leniently (the transport holds back
+    /// the requests of a run whose batch is being computed).
+    pub fn run_named(body: &[u8]) -> Option<String> {
+        decode::<Header>(body).ok()?.run
     }
 
     /// The request's op and fields; the bulk fields are decoded only for the
@@ -328,10 +407,16 @@ impl Service {
     /// The refusal of a request whose transport envelope is too long; the
     /// request itself is not looked at beyond its `seq`.
     pub fn refuse_envelope(&self, body: &[u8]) -> Vec<u8> {
-        let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
         let refusal = Refusal::BadRequest(
             "the message carries too many envelope frames (at most 4, 1024 bytes)".into(),
         );
+        Service::refusal(body, &refusal)
+    }
+
+    /// The reply refusing request `body` (looked at only for its `seq`)
+    /// with `refusal`, as a transport refuses what never reaches a handler.
+    pub fn refusal(body: &[u8], refusal: &Refusal) -> Vec<u8> {
+        let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
         encode_reply(&Reply::error(seq, refusal.code(), refusal.to_string()))
     }
 
@@ -340,8 +425,8 @@ impl Service {
         let runs: u64 = self
             .runs
             .names()
-            .filter_map(|name| self.runs.get(name).ok())
-            .map(Engine::bytes)
+            .filter_map(|name| self.runs.summary(name).ok())
+            .map(|summary| summary.bytes)
             .sum();
         runs + self.replies.bytes()
     }

@@ -131,6 +131,9 @@ pub struct Header {
     /// Sequence number.
     #[serde(default)]
     pub seq: Option<u64>,
+    /// The run the request names.
+    #[serde(default)]
+    pub run: Option<String>,
 }
 
 /// The operations a request can name.
@@ -182,6 +185,14 @@ impl Op {
     /// Every op's wire name.
     pub fn names() -> Vec<&'static str> {
         Op::ALL.iter().map(|(name, _)| *name).collect()
+    }
+
+    /// The op's wire name.
+    pub fn name(self) -> &'static str {
+        Op::ALL
+            .iter()
+            .find(|&&(_, op)| op == self)
+            .map_or("", |&(name, _)| name)
     }
 
     /// The op named `name`, if any.

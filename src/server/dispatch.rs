@@ -1,0 +1,205 @@
+//! From ZeroMQ messages to the service and back, in each run's order.
+//!
+//! Each message's last frame is a request (or an auth frame after it),
+//! answered behind the same envelope frames, so REQ and DEALER clients both
+//! work. A large batch goes to a worker with its run's engine; until it is
+//! back, the run's next requests wait here, in arrival order, while every
+//! other run's requests are answered.
+
+use std::collections::{HashMap, HashSet, VecDeque};
+
+use tracing::debug;
+
+use super::workers::Workers;
+use crate::service::{auth, Handled, Pending, Refusal, Service};
+
+/// Most envelope frames a request may carry: the peer's identity, REQ's
+/// empty delimiter, and a few routing frames of proxies in between.
+const MAX_ENVELOPE_FRAMES: usize = 4;
+
+/// Most bytes of envelope frames that are sent back with a reply.
+const MAX_ENVELOPE_BYTES: usize = 1024;
+
+/// A batch of at least this much work (rows × dim²) goes to a worker; a
+/// smaller one is computed on the loop, where handing it over would cost
+/// more than it saves (a 16-row batch at dim 256, about 0.1 ms).
+const OFFLOAD_WORK: u64 = 1 << 20;
+
+/// Most requests that may wait for one run's batch in progress.
+const MAX_WAITING: usize = 1024;
+
+/// A request as it came: the frames before it, it, and its auth frame.
+struct Message {
+    envelope: Vec<zmq::Message>,
+    body: zmq::Message,
+    auth: Option<zmq::Message>,
+}
+
+/// The batches out on workers and the requests waiting for them.
+pub struct Dispatch {
+    workers: Option<Workers>,
+    /// Each out batch's envelope and run.
+    out: HashMap<u64, (Vec<zmq::Message>, String)>,
+    /// Runs with a batch out.
+    busy: HashSet<String>,
+    waiting: HashMap<String, VecDeque<Message>>,
+    waiting_bytes: usize,
+    max_waiting_bytes: usize,
+    next_ticket: u64,
+}
+
+impl Dispatch {
+    /// Computes every batch on the loop (`workers` none) or hands the large
+    /// ones to `workers`; at most `max_waiting_bytes` of requests wait.
+    pub fn new(workers: Option<Workers>, max_waiting_bytes: usize) -> Self {
+        Dispatch {
+            workers,
+            out: HashMap::new(),
+            busy: HashSet::new(),
+            waiting: HashMap::new(),
+            waiting_bytes: 0,
+            max_waiting_bytes,
+            next_ticket: 0,
+        }
+    }
+
+    /// The workers, if batches go to any.
+    pub fn workers(&self) -> Option<&Workers> {
+        self.workers.as_ref()
+    }
+
+    /// Answers one message now, or holds it back behind its run's batch in
+    /// progress.
+    pub fn receive(
+        &mut self,
+        socket: &zmq::Socket,
+        service: &mut Service,
+        mut frames: Vec<zmq::Message>,
+    ) {
+        let auth = match frames.last() {
+            Some(last) if frames.len() > 2 && auth::is_auth_frame(last) => frames.pop(),
+            _ => None,
+        };
+        let Some(body) = frames.pop() else { return };
+        if frames.is_empty() {
+            return;
+        }
+        let envelope: usize = frames.iter().map(|f| f.len()).sum();
+        if frames.len() > MAX_ENVELOPE_FRAMES || envelope > MAX_ENVELOPE_BYTES {
+            // A longer envelope is not echoed: only the identity gets the refusal.
+            frames.truncate(1);
+            return send(socket, frames, service.refuse_envelope(&body));
+        }
+        let message = Message {
+            envelope: frames,
+            body,
+            auth,
+        };
+        let Some(run) = Service::run_named(&message.body).filter(|run| self.busy.contains(run))
+        else {
+            return self.answer(socket, service, message);
+        };
+        let queue = self.waiting.entry(run.clone()).or_default();
+        if queue.len() >= MAX_WAITING
+            || self.waiting_bytes + message.body.len() > self.max_waiting_bytes
+        {
+            let refusal = Refusal::Busy {
+                run,
+                waiting: queue.len(),
+                limit: MAX_WAITING,
+                limit_bytes: self.max_waiting_bytes,
+            };
+            return send(
+                socket,
+                message.envelope,
+                Service::refusal(&message.body, &refusal),
+            );
+        }
+        self.waiting_bytes += message.body.len();
+        queue.push_back(message);
+    }
+
+    /// Answers `message`, or hands its batch to a worker.
+    fn answer(&mut self, socket: &zmq::Socket, service: &mut Service, message: Message) {
+        let Message {
+            envelope,
+            body,
+            auth,
+        } = message;
+        match service.start(&body, auth.as_deref()) {
+            Handled::Reply(reply) => send(socket, envelope, reply),
+            Handled::Pending(pending) => match &self.workers {
+                Some(workers) if pending.work() >= OFFLOAD_WORK => {
+                    let ticket = self.next_ticket;
+                    self.next_ticket += 1;
+                    self.busy.insert(pending.run().to_string());
+                    self.out
+                        .insert(ticket, (envelope, pending.run().to_string()));
+                    workers.send(ticket, pending);
+                }
+                _ => send(socket, envelope, finish_here(service, pending)),
+            },
+        }
+    }
+
+    /// Answers the batches the workers computed, then the requests that
+    /// waited for them, in order, until a run has a batch out again.
+    pub fn collect(&mut self, socket: &zmq::Socket, service: &mut Service) {
+        let done = self.workers.as_ref().map(Workers::take_done);
+        for (ticket, computed) in done.into_iter().flatten() {
+            self.complete(socket, service, ticket, computed);
+        }
+    }
+
+    /// Waits for every batch out and answers it and the requests waiting
+    /// for it (at shutdown, before the last snapshots).
+    pub fn finish_all(&mut self, socket: &zmq::Socket, service: &mut Service) {
+        while !self.out.is_empty() {
+            let Some((ticket, computed)) = self.workers.as_ref().and_then(Workers::wait) else {
+                return;
+            };
+            self.complete(socket, service, ticket, computed);
+        }
+    }
+
+    fn complete(
+        &mut self,
+        socket: &zmq::Socket,
+        service: &mut Service,
+        ticket: u64,
+        computed: crate::service::Computed,
+    ) {
+        let Some((envelope, run)) = self.out.remove(&ticket) else {
+            return;
+        };
+        send(socket, envelope, service.finish(computed));
+        self.busy.remove(&run);
+        while !self.busy.contains(&run) {
+            let Some(queue) = self.waiting.get_mut(&run) else {
+                break;
+            };
+            let Some(message) = queue.pop_front() else {
+                self.waiting.remove(&run);
+                break;
+            };
+            self.waiting_bytes -= message.body.len();
+            self.answer(socket, service, message);
+        }
+    }
+}
+
+/// Computes a batch on the loop and answers it.
+fn finish_here(service: &mut Service, pending: Box<Pending>) -> Vec<u8> {
+    service.finish(pending.compute())
+}
+
+/// Sends `reply` behind the `envelope` frames.
+fn send(socket: &zmq::Socket, envelope: Vec<zmq::Message>, reply: Vec<u8>) {
+    let sent = envelope
+        .into_iter()
+        .try_for_each(|frame| socket.send(frame, zmq::SNDMORE))
+        .and_then(|()| socket.send(reply, 0));
+    if let Err(e) = sent {
+        debug!(error = %e, "reply not sent (peer gone)");
+    }
+}
