@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Every check: sets up the checkout, then formatting, lints, the Rust tests
-# and the Python tests (engine against the numpy oracle, wrappers on real
-# gymnasium and MuJoCo envs, the PPO example end to end).
+# Every check: sets up the checkout (.venv, and .venv-rllib for RLlib), then
+# formatting, lints, the Rust tests and the Python tests (engine against the
+# numpy oracle, wrappers on real gymnasium and MuJoCo envs, the PPO example
+# end to end, RLlib PPO on a local Ray cluster).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-"$root/scripts/setup.sh"
+"$root/scripts/setup-rllib.sh"
 cd "$root"
 export PATH="$root/.venv/bin:$PATH"
 
@@ -14,6 +15,9 @@ echo "== cargo clippy (python)"; cargo clippy --features python -- -D warnings
 echo "== ruff";                 ruff check python_client tests examples bench fuzz && ruff format --check python_client tests examples bench fuzz
 echo "== cargo test";           cargo test
 echo "== pytest";               python -m pytest tests/python -q
+# RLlib, and the wrappers again on the gymnasium ray[rllib] pins (1.2.2).
+echo "== pytest (RLlib)";       .venv-rllib/bin/python -m pytest -q -p no:cacheprovider \
+  tests/rllib tests/python/test_wrappers.py tests/python/test_rollout.py
 # Every test with a server again, with signed requests: the servers the tests
 # start and their clients all take the key from LITEE_AUTH_KEY.
 echo "== pytest (signed requests)"

@@ -1,0 +1,167 @@
+"""litee.rllib on a real local Ray cluster: PPO trains with the bonus through both backends, and the
+rewards the learner saw are the env's plus alpha * bonus, checked with the numpy oracle.
+
+Runs in the RLlib environment (.venv-rllib, made by scripts/setup.sh --rllib), whose gymnasium is the
+version ray[rllib] pins.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+import torch
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.ppo import PPOConfig
+from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
+from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.core import DEFAULT_MODULE_ID
+
+import litee
+from litee.rllib import LiteeBonus, keep_bonus_state
+
+from oracle import Oracle
+from sidecar import Server
+
+ALPHA = 0.5
+ITERATIONS = 2
+BATCH = 256
+
+# What the probes around LiteeBonus saw, per learner-connector call (the
+# learner is local: it runs in this process).
+SEEN: list[dict] = []
+
+
+def transitions(connector: ConnectorV2, episodes, shared_data):
+    """(episode, steps) of each chunk, the artificial last step PPO adds left out."""
+    artificial = int(bool(shared_data.get("_added_loss_mask_for_valid_episode_ts")))
+    chunks = [(e, len(e) - artificial) for e in connector.single_agent_episode_iterator(episodes, False)]
+    return [(e, n) for e, n in chunks if n > 0]
+
+
+class RecordEnvRewards(ConnectorV2):
+    """Before LiteeBonus: each transition's env reward."""
+
+    def __call__(self, *, rl_module, batch, episodes, shared_data=None, **kwargs):
+        chunks = transitions(self, episodes, shared_data or {})
+        SEEN.append({"env": np.concatenate([np.asarray(e.get_rewards(slice(0, n))) for e, n in chunks])})
+        return batch
+
+
+class RecordShapedRewards(ConnectorV2):
+    """After LiteeBonus: the rewards as shaped, and the critic's features of each next observation,
+    computed here from the module's value encoder with the same weights."""
+
+    def __call__(self, *, rl_module, batch, episodes, shared_data=None, **kwargs):
+        chunks = transitions(self, episodes, shared_data or {})
+        module = rl_module[DEFAULT_MODULE_ID]
+        observations = np.concatenate([e.get_observations(slice(1, n + 1)) for e, n in chunks])
+        with torch.no_grad():
+            inputs = torch.as_tensor(observations, dtype=torch.float32)
+            features = module.encoder.critic_encoder({"obs": inputs})["encoder_out"]
+        SEEN[-1]["shaped"] = np.concatenate([np.asarray(e.get_rewards(slice(0, n))) for e, n in chunks])
+        SEEN[-1]["features"] = features.double().numpy()
+        return batch
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    # The env runners unpickle the config, whose learner connector is defined here.
+    here = Path(__file__).parent
+    path = os.pathsep.join([str(here), str(here.parent / "python"), os.environ.get("PYTHONPATH", "")])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": {"PYTHONPATH": path}})
+    yield
+    ray.shutdown()
+
+
+def train(**bonus) -> Algorithm:
+    SEEN.clear()
+    config = (
+        PPOConfig()
+        .environment("MountainCar-v0")
+        .env_runners(num_env_runners=2, rollout_fragment_length=BATCH // 2)
+        .training(train_batch_size_per_learner=BATCH, minibatch_size=64, num_epochs=1)
+        .rl_module(model_config={"fcnet_hiddens": [16, 16]})
+        .learners(
+            learner_class=keep_bonus_state(PPOTorchLearner),
+            learner_connector=lambda obs_space, act_space: [
+                RecordEnvRewards(),
+                LiteeBonus(alpha=ALPHA, **bonus),
+                RecordShapedRewards(),
+            ],
+        )
+        .debugging(seed=1)
+    )
+    algo = config.build_algo()
+    for _ in range(ITERATIONS):
+        result = algo.train()
+    assert result["learners"]["litee_mean_bonus"] > 0
+    return algo
+
+
+def check_against_the_oracle() -> int:
+    """Every transition's shaped reward is its env reward plus alpha * bonus of its next observation's
+    features, the rows observed in the order the learner saw them; returns how many there were."""
+    assert len(SEEN) == ITERATIONS
+    oracle = Oracle(dim=16, alpha=ALPHA)
+    for seen in SEEN:
+        _, _, reward = oracle.observe(seen["features"])
+        assert seen["env"].shape == seen["shaped"].shape == reward.shape
+        assert np.all(seen["env"] == -1.0)  # MountainCar: -1 a step
+        np.testing.assert_allclose(seen["shaped"] - seen["env"], reward, rtol=1e-5, atol=1e-7)
+    return sum(len(seen["env"]) for seen in SEEN)
+
+
+def test_ppo_trains_with_the_embedded_bonus_and_checkpoints_keep_it(cluster, tmp_path):
+    algo = train()
+    rows = check_against_the_oracle()
+    (piece,) = [p for p in algo.learner_group._learner._learner_connector.connectors if isinstance(p, LiteeBonus)]
+    assert piece.bonus.stats()["rows"] == rows
+
+    algo.save(str(tmp_path / "checkpoint"))
+    algo.stop()
+    restored = Algorithm.from_checkpoint(str(tmp_path / "checkpoint"))
+    (back,) = [p for p in restored.learner_group._learner._learner_connector.connectors if isinstance(p, LiteeBonus)]
+    saved = back.get_state()["state"]
+    assert litee.Bonus.from_state(saved).stats()["rows"] == rows
+    assert saved == piece.bonus.state_dict()
+    restored.stop()
+
+
+def test_ppo_trains_with_a_shared_litee_server_run(cluster):
+    with Server("--bind", "tcp://127.0.0.1:*") as server:
+        algo = train(backend=server.address, run="rllib-ppo")
+        rows = check_against_the_oracle()
+        attached = litee.Bonus.attach(server.address, "rllib-ppo")
+        assert attached.stats()["rows"] == rows
+        piece = next(p for p in algo.learner_group._learner._learner_connector.connectors if isinstance(p, LiteeBonus))
+        assert piece.get_state() == {"backend": server.address, "run": "rllib-ppo"}
+        algo.stop()
+
+
+def test_episode_scope_is_refused_with_the_reason():
+    with pytest.raises(litee.LiteeError, match="scope='run' only"):
+        LiteeBonus(scope="episode")
+    with pytest.raises(litee.LiteeError) as refused:
+        LiteeBonus(alpha=-1.0)
+    assert refused.value.code == "invalid_config"
+
+
+def test_the_example_trains_and_checkpoints(tmp_path):
+    example = Path(__file__).parents[2] / "examples" / "rllib_ppo.py"
+    out = subprocess.run(
+        [sys.executable, str(example), "--iterations", "1", "--batch", "256", "--checkpoint", str(tmp_path / "c")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    line = next(json.loads(text) for text in out.stdout.splitlines() if text.startswith("{"))
+    assert line["iteration"] == 1 and line["litee_mean_bonus"] > 0
+    assert (tmp_path / "c").is_dir()
