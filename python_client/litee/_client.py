@@ -149,11 +149,13 @@ class RemoteEngine:
             for _ in range(self.retries + 1):
                 if self._socket is None:
                     self._socket = self._connect()
+                # Copied into the message: for the sizes requests have (up to
+                # megabytes), pyzmq's zero-copy send costs more than the copy.
                 if self._auth_key is None:
-                    self._socket.send(payload, copy=False)
+                    self._socket.send(payload)
                 else:  # signed afresh on each try: the signature's time is checked
                     frame = _engine.sign_request(self._auth_key, payload, time.time_ns() // 1_000_000)
-                    self._socket.send_multipart([payload, frame], copy=False)
+                    self._socket.send_multipart([payload, frame])
                 reply = self._await(self._seq)
                 if reply is not None:
                     break
