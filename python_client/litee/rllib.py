@@ -141,6 +141,7 @@ class LiteeBonus(ConnectorV2):
         if not chunks:
             return batch
         module = rl_module[DEFAULT_MODULE_ID] if DEFAULT_MODULE_ID in rl_module else rl_module
+        module = module.unwrapped()  # with several learners, the module inside its DDP wrapper
         next_observations = np.concatenate([episode.get_observations(slice(1, steps + 1)) for episode, steps in chunks])
         device = next(module.parameters()).device
         with torch.no_grad():

@@ -75,7 +75,7 @@ def cluster():
     # The env runners unpickle the config, whose learner connector is defined here.
     here = Path(__file__).parent
     path = os.pathsep.join([str(here), str(here.parent / "python"), os.environ.get("PYTHONPATH", "")])
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": {"PYTHONPATH": path}})
+    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": {"PYTHONPATH": path}})
     yield
     ray.shutdown()
 
@@ -142,6 +142,30 @@ def test_ppo_trains_with_a_shared_litee_server_run(cluster):
         assert attached.stats()["rows"] == rows
         piece = next(p for p in algo.learner_group._learner._learner_connector.connectors if isinstance(p, LiteeBonus))
         assert piece.get_state() == {"backend": server.address, "run": "rllib-ppo"}
+        algo.stop()
+
+
+def test_two_learners_share_one_server_run(cluster):
+    """Two learner actors (each its own process, the module in a DDP wrapper) observe into one run."""
+    with Server("--bind", "tcp://127.0.0.1:*") as server:
+        address = server.address
+        config = (
+            PPOConfig()
+            .environment("MountainCar-v0")
+            .env_runners(num_env_runners=2, rollout_fragment_length=BATCH // 4)
+            .training(train_batch_size_per_learner=BATCH // 2, minibatch_size=64, num_epochs=1)
+            .rl_module(model_config={"fcnet_hiddens": [16, 16]})
+            .learners(
+                num_learners=2,
+                learner_connector=lambda obs_space, act_space: LiteeBonus(alpha=ALPHA, backend=address, run="shared"),
+            )
+        )
+        algo = config.build_algo()
+        for _ in range(ITERATIONS):
+            result = algo.train()
+        assert result["learners"]["litee_mean_bonus"] > 0
+        sampled = result["env_runners"]["num_env_steps_sampled_lifetime"]
+        assert litee.Bonus.attach(address, "shared").stats()["rows"] == sampled
         algo.stop()
 
 
