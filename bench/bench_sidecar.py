@@ -4,7 +4,7 @@ One client process (pinned to core 0) drives the same `litee.Bonus` API on
 three backends, measured in this one run:
 
 - embedded: the engine in this process (the baseline);
-- ipc: a litee-server (pinned to core 1) over `ipc://`;
+- ipc: a litee-server (pinned to core 1, `--threads 1`) over `ipc://`;
 - tcp: the same server over tcp loopback.
 
 Throughput is embeddings/s observing unit-norm random rows in batches of B
@@ -51,7 +51,9 @@ def pin(core: int) -> None:
 
 def start_server(ipc_path: str) -> tuple[subprocess.Popen, dict[str, str]]:
     process = subprocess.Popen(
-        [str(BINARY), "--bind", f"ipc://{ipc_path}", "--bind", "tcp://127.0.0.1:*", "--log-format", "json"],
+        # One thread: the server has one core here (bench_threads.py measures --threads).
+        [str(BINARY), "--bind", f"ipc://{ipc_path}", "--bind", "tcp://127.0.0.1:*", "--threads", "1"]
+        + ["--log-format", "json"],
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=lambda: pin(1),
