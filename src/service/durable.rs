@@ -136,13 +136,15 @@ impl Service {
         if record.index != holds + 1 {
             return Err(format!("expected record {}", holds + 1));
         }
-        let (op, request) = self
+        let (op, mut request) = self
             .decode_request(&record.request)
             .map_err(|r| r.to_string())?;
         if !op.journaled() || request.run.as_deref() != Some(name) {
             return Err(format!("a {} request for another run", request.op));
         }
-        let reply = self.apply_now(op, &request).map_err(|r| r.to_string())?;
+        let reply = self
+            .apply_now(op, &mut request)
+            .map_err(|r| r.to_string())?;
         self.runs.next_record(name).map_err(|e| e.to_string())?;
         if encode_reply(&reply) != record.reply {
             warn!(run = %name, record = record.index, "a replayed record's reply differs from the one sent");

@@ -5,7 +5,7 @@ use serde_bytes::ByteBuf;
 use tracing::info;
 
 use super::auth::Role;
-use super::protocol::{f64_bytes, Op, Reply, Request, RunInfo, WireConfig, WireFlags};
+use super::protocol::{f64_bytes, Embeddings, Op, Reply, Request, RunInfo, WireConfig, WireFlags};
 use super::work::{Batch, Job, Step};
 use super::{Refusal, Service, STATE_COPIES};
 use crate::config::Scope;
@@ -28,7 +28,7 @@ fn ping(reply: &mut Reply) {
 impl Service {
     /// Applies a decoded request, computing its batch here if it has one;
     /// on a refusal nothing changed.
-    pub(super) fn apply_now(&mut self, op: Op, request: &Request) -> Result<Reply, Refusal> {
+    pub(super) fn apply_now(&mut self, op: Op, request: &mut Request) -> Result<Reply, Refusal> {
         match self.apply(op, request)? {
             Step::Reply(reply) => Ok(reply),
             Step::Compute(mut job) => {
@@ -39,8 +39,9 @@ impl Service {
     }
 
     /// Applies a decoded request, or checks its batch and takes its run's
-    /// engine out to compute it; on a refusal nothing changed.
-    pub(super) fn apply(&mut self, op: Op, request: &Request) -> Result<Step, Refusal> {
+    /// engine out to compute it (with the request's embeddings, moved out
+    /// of it); on a refusal nothing changed.
+    pub(super) fn apply(&mut self, op: Op, request: &mut Request) -> Result<Step, Refusal> {
         let mut reply = Reply::ok(request.seq);
         let reply_to = &mut reply;
         match op {
@@ -184,8 +185,9 @@ impl Service {
     }
 
     /// `observe` and `query`: a batch's bonuses, to compute.
-    fn bonuses(&mut self, op: Op, request: &Request) -> Result<Job, Refusal> {
-        let name = run_name(request)?;
+    fn bonuses(&mut self, op: Op, request: &mut Request) -> Result<Job, Refusal> {
+        let name = run_name(request)?.to_string();
+        let name = name.as_str();
         let embeddings = field(&request.embeddings, "embeddings")?;
         let (count, dim) = embeddings.shape_checked().map_err(Refusal::BadEmbeddings)?;
         let ids = request.env_ids.as_deref();
@@ -197,11 +199,10 @@ impl Service {
         };
         let need = self.check_batch(name, count, dim, use_)?;
         self.reserve(need, format!("a batch of {count} rows"))?;
-        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
         let batch = Batch::Rows {
             update,
-            rows,
-            env_ids: request.env_ids.clone(),
+            embeddings: take_embeddings(request)?,
+            env_ids: request.env_ids.take(),
         };
         self.check_out(name, batch, count, dim, need)
     }
@@ -227,8 +228,9 @@ impl Service {
 
     /// `observe_rollout`: a whole rollout's bonuses, as if stepped through,
     /// to compute.
-    fn rollout(&mut self, request: &Request) -> Result<Job, Refusal> {
-        let name = run_name(request)?;
+    fn rollout(&mut self, request: &mut Request) -> Result<Job, Refusal> {
+        let name = run_name(request)?.to_string();
+        let name = name.as_str();
         let embeddings = field(&request.embeddings, "embeddings")?;
         let shape = embeddings
             .any_shape_checked()
@@ -248,16 +250,19 @@ impl Service {
         // Two flags per row besides the batch's own needs.
         let need = self.check_batch(name, count, dim, Use::Observe(Some(&ids)))? + 2 * count as u64;
         self.reserve(need, format!("a rollout of {count} rows"))?;
-        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
         let read = |flags: &Option<WireFlags>, name: &str| {
             flags.as_ref().map(|f| f.to_flags(name)).transpose()
         };
+        let (observed, episode_ends) = (
+            read(&request.observed, "observed")?,
+            read(&request.episode_ends, "episode_ends")?,
+        );
         let batch = Batch::Rollout {
             shape: [steps, envs, dim],
-            rows,
-            observed: read(&request.observed, "observed")?,
-            episode_ends: read(&request.episode_ends, "episode_ends")?,
-            env_ids: request.env_ids.clone(),
+            embeddings: take_embeddings(request)?,
+            observed,
+            episode_ends,
+            env_ids: request.env_ids.take(),
         };
         self.check_out(name, batch, count, dim, need)
     }
@@ -429,6 +434,15 @@ impl Service {
         info!(run = %name, "run closed");
         Ok(())
     }
+}
+
+/// The request's embeddings, moved out of it once every check has passed:
+/// they are read where the batch is computed.
+fn take_embeddings(request: &mut Request) -> Result<Embeddings, Refusal> {
+    request
+        .embeddings
+        .take()
+        .ok_or_else(|| Refusal::BadRequest("missing field `embeddings`".into()))
 }
 
 fn run_name(request: &Request) -> Result<&str, Refusal> {

@@ -296,7 +296,7 @@ impl Service {
             Lookup::Stale(latest) => return refuse(Refusal::StaleSeq { seq, latest }),
             Lookup::New => {}
         }
-        let (op, request) = match self.decode_request(body) {
+        let (op, mut request) = match self.decode_request(body) {
             Ok(decoded) => decoded,
             Err(r) => return refuse(r),
         };
@@ -328,7 +328,7 @@ impl Service {
             decoded: Instant::now(),
             heard,
         };
-        match self.apply(op, &request) {
+        match self.apply(op, &mut request) {
             Ok(Step::Compute(job)) => {
                 // Kept for its journal record, if it gets one.
                 let journaled = op.journaled() && self.settings.data_dir.is_some();

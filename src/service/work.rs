@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 
-use super::protocol::{Op, Reply};
+use super::protocol::{Embeddings, Op, Reply};
 use super::{Refusal, Service};
 use crate::engine::{Bonuses, Engine, FlagsBuf, Rollout};
 
@@ -16,13 +16,13 @@ pub(super) enum Batch {
     /// `observe` (updates) or `query` (does not).
     Rows {
         update: bool,
-        rows: Vec<f64>,
+        embeddings: Embeddings,
         env_ids: Option<Vec<u64>>,
     },
     /// `observe_rollout`.
     Rollout {
         shape: [usize; 3],
-        rows: Vec<f64>,
+        embeddings: Embeddings,
         observed: Option<FlagsBuf>,
         episode_ends: Option<FlagsBuf>,
         env_ids: Option<Vec<u64>>,
@@ -30,28 +30,33 @@ pub(super) enum Batch {
 }
 
 impl Batch {
-    fn compute(&self, engine: &mut Engine) -> crate::Result<Bonuses> {
-        match self {
+    /// The batch's bonuses: its rows read as `f64` (their shape and dtype
+    /// were checked with the request), then given to the engine.
+    fn compute(&self, engine: &mut Engine) -> Result<Bonuses, Refusal> {
+        let (Batch::Rows { embeddings, .. } | Batch::Rollout { embeddings, .. }) = self;
+        let rows = embeddings.to_f64().map_err(Refusal::BadEmbeddings)?;
+        let out = match self {
             Batch::Rows {
                 update: true,
-                rows,
                 env_ids,
-            } => engine.observe(rows, env_ids.as_deref()),
-            Batch::Rows { rows, env_ids, .. } => engine.query(rows, env_ids.as_deref()),
+                ..
+            } => engine.observe(&rows, env_ids.as_deref()),
+            Batch::Rows { env_ids, .. } => engine.query(&rows, env_ids.as_deref()),
             Batch::Rollout {
                 shape,
-                rows,
                 observed,
                 episode_ends,
                 env_ids,
+                ..
             } => engine.observe_rollout(&Rollout {
                 shape,
-                rows,
+                rows: &rows,
                 observed: observed.as_ref().map(FlagsBuf::as_flags),
                 episode_ends: episode_ends.as_ref().map(FlagsBuf::as_flags),
                 env_ids: env_ids.as_deref(),
             }),
-        }
+        };
+        Ok(out?)
     }
 
     fn updates(&self) -> bool {
@@ -82,7 +87,7 @@ pub(super) struct Job {
 
 impl Job {
     /// Computes the batch on the job's engine.
-    pub(super) fn compute(&mut self) -> crate::Result<Bonuses> {
+    pub(super) fn compute(&mut self) -> Result<Bonuses, Refusal> {
         self.batch.compute(&mut self.engine)
     }
 }
@@ -138,7 +143,7 @@ impl Pending {
 #[derive(Debug)]
 pub struct Computed {
     job: Job,
-    result: crate::Result<Bonuses>,
+    result: Result<Bonuses, Refusal>,
     context: Context,
 }
 
@@ -167,7 +172,7 @@ impl Service {
     pub(super) fn check_in(
         &mut self,
         job: Job,
-        result: crate::Result<Bonuses>,
+        result: Result<Bonuses, Refusal>,
         seq: u64,
     ) -> Result<Reply, Refusal> {
         let Job {
