@@ -6,12 +6,12 @@
 //! back, the run's next requests wait here, in arrival order, while every
 //! other run's requests are answered.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, VecDeque};
 
 use tracing::debug;
 
 use super::workers::Workers;
-use crate::service::{auth, Handled, Pending, Refusal, Service};
+use crate::service::{auth, Handled, Refusal, Service};
 
 /// Most envelope frames a request may carry: the peer's identity, REQ's
 /// empty delimiter, and a few routing frames of proxies in between.
@@ -38,10 +38,9 @@ struct Message {
 /// The batches out on workers and the requests waiting for them.
 pub struct Dispatch {
     workers: Option<Workers>,
-    /// Each out batch's envelope and run.
+    /// Each out batch's envelope and run (whose engine the service then
+    /// holds as out: `Runs::is_out`).
     out: HashMap<u64, (Vec<zmq::Message>, String)>,
-    /// Runs with a batch out.
-    busy: HashSet<String>,
     waiting: HashMap<String, VecDeque<Message>>,
     waiting_bytes: usize,
     max_waiting_bytes: usize,
@@ -55,7 +54,6 @@ impl Dispatch {
         Dispatch {
             workers,
             out: HashMap::new(),
-            busy: HashSet::new(),
             waiting: HashMap::new(),
             waiting_bytes: 0,
             max_waiting_bytes,
@@ -95,7 +93,7 @@ impl Dispatch {
             body,
             auth,
         };
-        let Some(run) = Service::run_named(&message.body).filter(|run| self.busy.contains(run))
+        let Some(run) = Service::run_named(&message.body).filter(|run| service.runs().is_out(run))
         else {
             return self.answer(socket, service, message);
         };
@@ -132,12 +130,11 @@ impl Dispatch {
                 Some(workers) if pending.work() >= OFFLOAD_WORK => {
                     let ticket = self.next_ticket;
                     self.next_ticket += 1;
-                    self.busy.insert(pending.run().to_string());
                     self.out
                         .insert(ticket, (envelope, pending.run().to_string()));
                     workers.send(ticket, pending);
                 }
-                _ => send(socket, envelope, finish_here(service, pending)),
+                _ => send(socket, envelope, service.finish(pending.compute())),
             },
         }
     }
@@ -173,8 +170,7 @@ impl Dispatch {
             return;
         };
         send(socket, envelope, service.finish(computed));
-        self.busy.remove(&run);
-        while !self.busy.contains(&run) {
+        while !service.runs().is_out(&run) {
             let Some(queue) = self.waiting.get_mut(&run) else {
                 break;
             };
@@ -186,11 +182,6 @@ impl Dispatch {
             self.answer(socket, service, message);
         }
     }
-}
-
-/// Computes a batch on the loop and answers it.
-fn finish_here(service: &mut Service, pending: Box<Pending>) -> Vec<u8> {
-    service.finish(pending.compute())
 }
 
 /// Sends `reply` behind the `envelope` frames.

@@ -262,14 +262,8 @@ impl Service {
                 Ok(signed) => role = signed,
                 Err(failure) => {
                     self.failures.count(&failure);
-                    // The seq, read leniently, only lets the client match the refusal.
-                    let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
                     let refusal = Refusal::Unauthenticated(failure.to_string());
-                    return Handled::Reply(encode_reply(&Reply::error(
-                        seq,
-                        refusal.code(),
-                        refusal.to_string(),
-                    )));
+                    return Handled::Reply(Service::refusal(body, &refusal));
                 }
             }
         }
@@ -413,7 +407,8 @@ impl Service {
         Service::refusal(body, &refusal)
     }
 
-    /// The reply refusing request `body` (looked at only for its `seq`)
+    /// The reply refusing request `body` (looked at only for its `seq`, read
+    /// leniently so the client can match the refusal)
     /// with `refusal`, as a transport refuses what never reaches a handler.
     pub fn refusal(body: &[u8], refusal: &Refusal) -> Vec<u8> {
         let seq = decode::<Header>(body).ok().and_then(|h| h.seq);
