@@ -7,12 +7,14 @@ three backends, measured in this one run:
 - ipc: a litee-server (pinned to core 1, `--threads 1`) over `ipc://`;
 - tcp: the same server over tcp loopback.
 
-Throughput is embeddings/s observing unit-norm random rows in batches of B
-(best of 5 windows: these machines are noisy). Latency is the round trip of
-one `observe` at B = 1, p50 and p99 over --calls calls. Floors are
-measured next to it: a protocol `ping` to the same server through litee's
-client (the same path an observe takes, without the batch), the same ping
-sent with pyzmq and msgpack, and a bare pyzmq DEALER/ROUTER echo between
+Throughput is embeddings/s observing unit-norm random rows in batches of B,
+each backend's best of 5 windows; the backends take turns window by window,
+so a change in the machine's speed (these machines are noisy) falls on all
+of them alike. Latency is the round trip of one `observe` at B = 1, p50 and
+p99 over --calls calls, the observes and the protocol pings below taking
+turns in the same way. Floors are measured next to it: a protocol `ping` to
+the same server through litee's client (the same path an observe takes,
+without the batch), the same ping sent with pyzmq and msgpack, and a bare pyzmq DEALER/ROUTER echo between
 two Python processes. Last, where one observe's time goes over ipc (p50 of
 each part, B = 1 and B = 64), from traced requests: the client's reading of
 the array, encoding and decoding (timed by the client, in Rust), the
@@ -71,16 +73,30 @@ def start_server(ipc_path: str) -> tuple[subprocess.Popen, dict[str, str]]:
     return process, endpoints
 
 
-def throughput(bonus: litee.Bonus, pool: np.ndarray, batch: int, seconds: float, windows: int = 5) -> float:
-    bonus.observe(pool[:batch])
-    done, best = batch, 0.0
-    for _ in range(windows):
+class Feed:
+    """One backend's bonus and its place in the pool: each observes fresh rows."""
+
+    def __init__(self, bonus: litee.Bonus, pool: np.ndarray, batch: int):
+        self.bonus, self.pool, self.batch = bonus, pool, batch
+        bonus.observe(pool[:batch])
+        self.done = batch
+
+    def window(self, seconds: float) -> float:
+        """Embeddings/s over one window of `seconds`."""
         start, rows = time.perf_counter(), 0
-        while done + batch <= len(pool) and time.perf_counter() - start < seconds / windows:
-            bonus.observe(pool[done : done + batch])
-            done, rows = done + batch, rows + batch
-        if rows:
-            best = max(best, rows / (time.perf_counter() - start))
+        while self.done + self.batch <= len(self.pool) and time.perf_counter() - start < seconds:
+            self.bonus.observe(self.pool[self.done : self.done + self.batch])
+            self.done, rows = self.done + self.batch, rows + self.batch
+        return rows / (time.perf_counter() - start)
+
+
+def interleaved_throughput(feeds: dict[str, Feed], seconds: float, windows: int = 5) -> dict[str, float]:
+    """Each backend's best window; the backends take turns, so a change in the
+    machine's speed falls on all of them alike."""
+    best = dict.fromkeys(feeds, 0.0)
+    for _ in range(windows):
+        for name, feed in feeds.items():
+            best[name] = max(best[name], feed.window(seconds / windows))
     return best
 
 
@@ -90,14 +106,23 @@ def percentiles(samples: list[float]) -> tuple[float, float]:
 
 
 def latency(call, calls: int) -> tuple[float, float]:
-    for _ in range(200):
-        call()
-    samples = []
-    for _ in range(calls):
-        start = time.perf_counter()
-        call()
-        samples.append(time.perf_counter() - start)
-    return percentiles(samples)
+    return interleaved_latency({"call": call}, calls)["call"]
+
+
+def interleaved_latency(calls_by_name: dict, calls: int, rounds: int = 5) -> dict[str, tuple[float, float]]:
+    """p50 and p99 of each call, taken in turns of calls/rounds each, so the
+    ratios between them hold however the machine's speed moves."""
+    for call in calls_by_name.values():
+        for _ in range(200):
+            call()
+    samples: dict[str, list[float]] = {name: [] for name in calls_by_name}
+    for _ in range(rounds):
+        for name, call in calls_by_name.items():
+            for _ in range(calls // rounds):
+                start = time.perf_counter()
+                call()
+                samples[name].append(time.perf_counter() - start)
+    return {name: percentiles(values) for name, values in samples.items()}
 
 
 def ping_latency(address: str, calls: int) -> tuple[float, float]:
@@ -210,24 +235,29 @@ def main() -> None:
             print(f"\n{'B':>3}  {'backend':<9} {'embeddings/s':>13} {'vs embedded':>12}")
             table = {}
             for batch in args.batches:
-                for name, backend in backends.items():
-                    run = None if name == "embedded" else f"bench-{name}-{batch}"
-                    with litee.Bonus(d, backend=backend, run=run) as bonus:
-                        rate = throughput(bonus, pool, batch, args.seconds)
-                    table[batch, name] = rate
-                    ratio = rate / table[batch, "embedded"]
-                    print(f"{batch:>3}  {name:<9} {rate:>13,.0f} {ratio:>11.2f}x", flush=True)
-            print(f"\nround trip at B = 1 over {args.calls} calls (us)")
+                runs = {name: None if name == "embedded" else f"bench-{name}-{batch}" for name in backends}
+                bonuses = {name: litee.Bonus(d, backend=backend, run=runs[name]) for name, backend in backends.items()}
+                feeds = {name: Feed(bonus, pool, batch) for name, bonus in bonuses.items()}
+                rates = interleaved_throughput(feeds, args.seconds)
+                for name, bonus in bonuses.items():
+                    bonus.close()
+                    table[batch, name] = rates[name]
+                    ratio = rates[name] / rates["embedded"]
+                    print(f"{batch:>3}  {name:<9} {rates[name]:>13,.0f} {ratio:>11.2f}x", flush=True)
+            print(f"\nround trip at B = 1 over {args.calls} calls (us), observes and pings taking turns")
             print(f"{'what':<52} {'p50':>8} {'p99':>8}")
             one = pool[:1]
-            rows = {}
-            for name, backend in backends.items():
-                run = None if name == "embedded" else f"latency-{name}"
-                with litee.Bonus(d, backend=backend, run=run) as bonus:
-                    rows[f"observe, {name}"] = latency(lambda b=bonus: b.observe(one), args.calls)
-            for name in ("ipc", "tcp"):
-                remote = _engine.Remote(endpoints[name], f"ping-{name}", _engine.config(d))
-                rows[f"protocol ping, {name}"] = latency(remote.ping, args.calls)
+            bonuses = {
+                name: litee.Bonus(d, backend=backend, run=None if name == "embedded" else f"latency-{name}")
+                for name, backend in backends.items()
+            }
+            config = _engine.config(d)
+            remotes = {name: _engine.Remote(endpoints[name], f"ping-{name}", config) for name in ("ipc", "tcp")}
+            calls = {f"observe, {name}": lambda b=bonus: b.observe(one) for name, bonus in bonuses.items()}
+            calls.update({f"protocol ping, {name}": remote.ping for name, remote in remotes.items()})
+            rows = interleaved_latency(calls, args.calls)
+            for bonus in bonuses.values():
+                bonus.close()
             rows["ping by pyzmq + msgpack, ipc"] = ping_latency(endpoints["ipc"], args.calls)
             request_bytes = {"bare pyzmq echo, ipc": 100}
             for b in (16, 64):
