@@ -1,5 +1,6 @@
-"""litee.rllib on a real local Ray cluster: PPO trains with the bonus through both backends, and the
-rewards the learner saw are the env's plus alpha * bonus, checked with the numpy oracle.
+"""litee.rllib on a real local Ray cluster: PPO trains with the bonus through both backends, and APPO
+(V-trace, its learner in an actor of its own) with the embedded one; the rewards the learner saw are
+the env's plus alpha * bonus, checked with the numpy oracle.
 
 Runs in the RLlib environment (.venv-rllib, made by scripts/setup.sh --rllib), whose gymnasium is the
 version ray[rllib] pins.
@@ -18,6 +19,8 @@ import pytest
 import ray
 import torch
 from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.appo import APPOConfig
+from ray.rllib.algorithms.appo.torch.appo_torch_learner import APPOTorchLearner
 from ray.rllib.algorithms.ppo import PPOConfig
 from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
 from ray.rllib.connectors.connector_v2 import ConnectorV2
@@ -56,7 +59,12 @@ class RecordEnvRewards(ConnectorV2):
 
 class RecordShapedRewards(ConnectorV2):
     """After LiteeBonus: the rewards as shaped, and the critic's features of each next observation,
-    computed here from the module's value encoder with the same weights."""
+    computed here from the module's value encoder with the same weights. With `into`, a learner in
+    another process also writes what it saw there, one numbered file per call."""
+
+    def __init__(self, *args, into: str | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.into = into
 
     def __call__(self, *, rl_module, batch, episodes, shared_data=None, **kwargs):
         chunks = transitions(self, episodes, shared_data or {})
@@ -67,6 +75,12 @@ class RecordShapedRewards(ConnectorV2):
             features = module.encoder.critic_encoder({"obs": inputs})["encoder_out"]
         SEEN[-1]["shaped"] = np.concatenate([np.asarray(e.get_rewards(slice(0, n))) for e, n in chunks])
         SEEN[-1]["features"] = features.double().numpy()
+        if self.into:
+            # Written whole, then renamed: stopping the algorithm may cut a call short.
+            path = Path(self.into) / f"{len(SEEN):06d}.npz"
+            with open(path.with_suffix(".part"), "wb") as file:
+                np.savez(file, **SEEN[-1])
+            os.replace(path.with_suffix(".part"), path)
         return batch
 
 
@@ -105,10 +119,10 @@ def train(**bonus) -> Algorithm:
     return algo
 
 
-def check_against_the_oracle() -> int:
+def check_against_the_oracle(calls: int = ITERATIONS) -> int:
     """Every transition's shaped reward is its env reward plus alpha * bonus of its next observation's
     features, the rows observed in the order the learner saw them; returns how many there were."""
-    assert len(SEEN) == ITERATIONS
+    assert len(SEEN) == calls
     oracle = Oracle(dim=16, alpha=ALPHA)
     for seen in SEEN:
         _, _, reward = oracle.observe(seen["features"])
@@ -143,6 +157,38 @@ def test_ppo_trains_with_a_shared_litee_server_run(cluster):
         piece = next(p for p in algo.learner_group._learner._learner_connector.connectors if isinstance(p, LiteeBonus))
         assert piece.get_state() == {"backend": server.address, "run": "rllib-ppo"}
         algo.stop()
+
+
+def test_appo_shapes_the_rewards_before_v_trace(cluster, tmp_path):
+    """APPO's learner runs in an actor of its own and trains asynchronously: its connector calls, written
+    to files there, all carry env reward + alpha * bonus, in the order the learner made them."""
+    into = str(tmp_path)
+    config = (
+        APPOConfig()
+        .environment("MountainCar-v0")
+        .env_runners(num_env_runners=2, rollout_fragment_length=64)
+        .training(train_batch_size_per_learner=BATCH)
+        .rl_module(model_config={"fcnet_hiddens": [16, 16]})
+        .learners(
+            learner_class=keep_bonus_state(APPOTorchLearner),
+            learner_connector=lambda obs_space, act_space: [
+                RecordEnvRewards(),
+                LiteeBonus(alpha=ALPHA),
+                RecordShapedRewards(into=into),
+            ],
+        )
+        .debugging(seed=1)
+    )
+    algo = config.build_algo()
+    bonuses = [algo.train().get("learners", {}).get("litee_mean_bonus") for _ in range(3)]
+    algo.stop()
+    assert any(bonus and bonus > 0 for bonus in bonuses)
+    SEEN.clear()
+    for path in sorted(tmp_path.glob("*.npz")):
+        with np.load(path) as seen:
+            SEEN.append(dict(seen))
+    assert SEEN, "the learner connector never ran"
+    check_against_the_oracle(calls=len(SEEN))
 
 
 def test_two_learners_share_one_server_run(cluster):
