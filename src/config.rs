@@ -67,6 +67,31 @@ pub enum FirstRow {
     Zero,
 }
 
+/// The float type a run's design matrices are kept and computed in. The
+/// moments, bonuses and rewards are float64 either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Every result within the contract's accuracy (the default).
+    #[default]
+    Float64,
+    /// Half the bytes and twice the vector lanes: faster, with `b` to
+    /// about float32's precision instead (README, "Configuration").
+    Float32,
+}
+
+impl Precision {
+    /// Whether this is the default, which a saved state leaves out, so a
+    /// float64 state reads the same in builds from before the field.
+    pub fn is_float64(&self) -> bool {
+        *self == Precision::Float64
+    }
+}
+
+/// The ridges a float32 run accepts: `λ` and `√λ` stay normal floats, and
+/// the matrices' limits (`litee::engine::max_trace`) stay above `λ·d`.
+pub const FLOAT32_RIDGE: std::ops::RangeInclusive<f64> = 1e-30..=1e20;
+
 macro_rules! named_enum {
     ($ty:ident, $field:literal, $($variant:ident => $name:literal),+) => {
         impl $ty {
@@ -106,6 +131,7 @@ named_enum!(Scope, "scope", Run => "run", Episode => "episode");
 named_enum!(Form, "form", Sqrt => "sqrt", Quadratic => "quadratic");
 named_enum!(Normalize, "normalize", None => "none", Std => "std");
 named_enum!(FirstRow, "first_row", Bonus => "bonus", Zero => "zero");
+named_enum!(Precision, "precision", Float64 => "float64", Float32 => "float32");
 
 /// What kind of value a config field holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -114,7 +140,8 @@ pub enum Kind {
     Count,
     /// A float (`ridge`, `alpha`).
     Real,
-    /// One of the field's names (`mode`, `scope`, `form`, `normalize`, `first_row`).
+    /// One of the field's names (`mode`, `scope`, `form`, `normalize`,
+    /// `first_row`, `precision`).
     Name,
 }
 
@@ -141,7 +168,7 @@ pub enum Value<'a> {
 }
 
 /// Every config field, in the contract's (and the protocol's) order.
-pub const FIELDS: [(&str, Kind); 9] = [
+pub const FIELDS: [(&str, Kind); 10] = [
     ("dim", Kind::Count),
     ("ridge", Kind::Real),
     ("alpha", Kind::Real),
@@ -151,6 +178,7 @@ pub const FIELDS: [(&str, Kind); 9] = [
     ("normalize", Kind::Name),
     ("seed", Kind::Count),
     ("first_row", Kind::Name),
+    ("precision", Kind::Name),
 ];
 
 /// The configuration of one run. [`Config::new`] gives the contract's defaults.
@@ -177,6 +205,9 @@ pub struct Config {
     /// read with its default.
     #[serde(default)]
     pub first_row: FirstRow,
+    /// float64 or float32 matrices. Left out of saved states when float64.
+    #[serde(default, skip_serializing_if = "Precision::is_float64")]
+    pub precision: Precision,
 }
 
 impl fmt::Display for Config {
@@ -184,7 +215,8 @@ impl fmt::Display for Config {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "dim={} ridge={} alpha={} mode={} scope={} form={} normalize={} seed={} first_row={}",
+            "dim={} ridge={} alpha={} mode={} scope={} form={} normalize={} seed={} first_row={} \
+             precision={}",
             self.dim,
             self.ridge,
             self.alpha,
@@ -193,7 +225,8 @@ impl fmt::Display for Config {
             self.form,
             self.normalize,
             self.seed,
-            self.first_row
+            self.first_row,
+            self.precision
         )
     }
 }
@@ -211,6 +244,7 @@ impl Config {
             normalize: Normalize::None,
             seed: 0,
             first_row: FirstRow::Bonus,
+            precision: Precision::Float64,
         }
     }
 
@@ -248,6 +282,7 @@ impl Config {
             ("form", Value::Name(s)) => self.form = s.parse()?,
             ("normalize", Value::Name(s)) => self.normalize = s.parse()?,
             ("first_row", Value::Name(s)) => self.first_row = s.parse()?,
+            ("precision", Value::Name(s)) => self.precision = s.parse()?,
             _ => return Err(wrong()),
         }
         Ok(())
@@ -265,6 +300,7 @@ impl Config {
             "form" => Value::Name(self.form.as_str()),
             "normalize" => Value::Name(self.normalize.as_str()),
             "first_row" => Value::Name(self.first_row.as_str()),
+            "precision" => Value::Name(self.precision.as_str()),
             _ => return None,
         })
     }
@@ -281,6 +317,17 @@ impl Config {
             return Err(Error::InvalidConfig {
                 field: "ridge",
                 reason: format!("must be finite and > 0, got {}", self.ridge),
+            });
+        }
+        if self.precision == Precision::Float32 && !FLOAT32_RIDGE.contains(&self.ridge) {
+            return Err(Error::InvalidConfig {
+                field: "ridge",
+                reason: format!(
+                    "must be in {:e}..={:e} with precision float32, got {}",
+                    FLOAT32_RIDGE.start(),
+                    FLOAT32_RIDGE.end(),
+                    self.ridge
+                ),
             });
         }
         if !(0.0..=MAX_ALPHA).contains(&self.alpha) {

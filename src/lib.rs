@@ -44,6 +44,6 @@ pub mod state;
 #[cfg(feature = "python")]
 mod python;
 
-pub use config::{Config, FirstRow, Form, Mode, Normalize, Scope, MAX_DIM};
+pub use config::{Config, FirstRow, Form, Mode, Normalize, Precision, Scope, MAX_DIM};
 pub use engine::{Bonuses, Engine, Flags, FlagsBuf, Rollout, Stats};
 pub use error::{At, Error, Result};

@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
 
-use crate::config::{Config, Scope};
+use crate::config::{Config, Precision, Scope};
 use crate::engine::{Covariance, Engine, LastBatch, Matrices, NormalStream, RunningMoments};
 use crate::error::{Error, Result};
 
@@ -115,13 +115,14 @@ impl SavedMatrix {
     fn of(cov: &Covariance) -> Self {
         let (anchor, pending) = cov.parts();
         SavedMatrix {
-            anchor: ByteBuf::from(le_bytes(anchor)),
-            pending: ByteBuf::from(le_bytes(pending)),
+            anchor: ByteBuf::from(le_bytes(&anchor)),
+            pending: ByteBuf::from(le_bytes(&pending)),
         }
     }
 
-    fn rebuild(&self, dim: usize, ridge: f64) -> Result<Covariance> {
-        Covariance::rebuild(dim, ridge, from_le(&self.anchor)?, from_le(&self.pending)?)
+    fn rebuild(&self, dim: usize, ridge: f64, precision: Precision) -> Result<Covariance> {
+        let (anchor, pending) = (from_le(&self.anchor)?, from_le(&self.pending)?);
+        Covariance::rebuild(dim, ridge, precision, anchor, pending)
     }
 }
 
@@ -175,7 +176,8 @@ mod v1 {
 
     impl Matrix {
         pub fn rebuild(self, dim: usize, ridge: f64) -> Result<Covariance> {
-            Covariance::rebuild(dim, ridge, self.exact.as_slice().to_vec(), self.pending)
+            let anchor = self.exact.as_slice().to_vec();
+            Covariance::rebuild(dim, ridge, Precision::Float64, anchor, self.pending)
         }
     }
 }
@@ -230,11 +232,12 @@ impl Engine {
         }
         let saved: Saved = rmp_serde::from_slice(payload).map_err(undecodable)?;
         let (dim, ridge) = checked_config(&saved.config)?;
+        let precision = saved.config.precision;
         let matrices = match &saved.matrices {
-            SavedMatrices::Run(m) => Matrices::Run(m.rebuild(dim, ridge)?),
+            SavedMatrices::Run(m) => Matrices::Run(m.rebuild(dim, ridge, precision)?),
             SavedMatrices::Episode(envs) => Matrices::Episode(
                 envs.iter()
-                    .map(|(&id, m)| Ok((id, m.rebuild(dim, ridge)?)))
+                    .map(|(&id, m)| Ok((id, m.rebuild(dim, ridge, precision)?)))
                     .collect::<Result<_>>()?,
             ),
         };

@@ -1,10 +1,11 @@
 //! Every instruction set the engine's kernels are built for gives the same
 //! bits: each path this CPU has is forced in turn and runs one workload
-//! (batches of every shape, both modes, both scopes, queries, a rollout),
-//! whose outputs and final state must equal the widest path's exactly.
+//! (batches of every shape, both modes, both scopes, both precisions,
+//! queries, a rollout), whose outputs and final state must equal the widest
+//! path's exactly.
 
 use litee::engine::isa::{self, Isa};
-use litee::{Config, Engine, Flags, Form, Mode, Normalize, Rollout, Scope};
+use litee::{Config, Engine, Flags, Form, Mode, Normalize, Precision, Rollout, Scope};
 
 const DIM: usize = 48;
 
@@ -34,6 +35,18 @@ fn workload() -> Vec<u64> {
         Config {
             scope: Scope::Episode,
             form: Form::Quadratic,
+            ..Config::new(DIM)
+        },
+        // float32 takes the kernels' plain loops on every path.
+        Config {
+            precision: Precision::Float32,
+            mode: Mode::Ts,
+            seed: 3,
+            ..Config::new(DIM)
+        },
+        Config {
+            precision: Precision::Float32,
+            scope: Scope::Episode,
             ..Config::new(DIM)
         },
     ];

@@ -153,6 +153,7 @@ fn script() -> Vec<(&'static str, &'static str, Vec<u8>)> {
                     normalize: None,
                     seed: None,
                     first_row: None,
+                    precision: None,
                 }),
                 ..request("c2", 1, "open")
             },

@@ -17,17 +17,23 @@
 //!
 //! Rows of one batch share each pass over `L`, yet each row's arithmetic is
 //! the same as if it came alone, so batching never changes a result.
+//!
+//! A [`Design`] computes in float64 or float32 ([`Precision`]); a
+//! [`Covariance`] is either, taking and giving float64.
+
+use std::borrow::Cow;
 
 use nalgebra::DMatrix;
 
 use super::kernels::{
     cholesky_in_place, dot, forward_solve, forward_solve_rows, lower_rank_update, lower_solve_rows,
-    transposed_matvec_rows,
+    transposed_matvec_rows, Real,
 };
+use crate::config::Precision;
 use crate::error::{Error, Result};
 
 /// The block closes once `|y|²` exceeds `b` by this factor: `|y|² − |h|²`
-/// then loses at most six of its sixteen digits.
+/// then loses at most six of its sixteen digits (float64).
 pub const CANCELLATION_GUARD: f64 = 1e6;
 
 /// Rows of a query that share one pass over the factor.
@@ -42,6 +48,54 @@ pub const MAX_NORM_OVER_RIDGE: f64 = 1e100;
 /// factorisation forms and its largest diagonal shift stay finite.
 pub const MAX_TRACE: f64 = 1e290;
 
+/// What a design matrix needs of its float type beyond the kernels.
+pub trait Element: Real {
+    /// [`CANCELLATION_GUARD`] for this type.
+    const CANCELLATION_GUARD: Self;
+    /// The first diagonal shift re-anchoring tries, relative to the largest
+    /// diagonal entry: a few hundred roundings of it.
+    const FIRST_SHIFT: Self;
+    /// [`MAX_NORM_OVER_RIDGE`] for this type.
+    const MAX_NORM_OVER_RIDGE: f64;
+    /// [`MAX_TRACE`] for this type.
+    const MAX_TRACE: f64;
+}
+
+impl Element for f64 {
+    const CANCELLATION_GUARD: f64 = CANCELLATION_GUARD;
+    const FIRST_SHIFT: f64 = 1e-12;
+    const MAX_NORM_OVER_RIDGE: f64 = MAX_NORM_OVER_RIDGE;
+    const MAX_TRACE: f64 = MAX_TRACE;
+}
+
+impl Element for f32 {
+    /// `|y|² − |h|²` then loses at most three of float32's seven digits.
+    const CANCELLATION_GUARD: f32 = 1e3;
+    const FIRST_SHIFT: f32 = 1e-5;
+    /// So that `b`, `|y|²` and every product of the kernels stay far inside
+    /// float32 (whose largest value is 3.4e38).
+    const MAX_NORM_OVER_RIDGE: f64 = 1e30;
+    /// Every entry, row sum and shift of a float32 factorisation stays
+    /// finite under it, up to `dim` 8192.
+    const MAX_TRACE: f64 = 1e30;
+}
+
+/// The largest `‖φ‖²/λ` a row may have in a run of `precision`.
+pub fn max_norm_over_ridge(precision: Precision) -> f64 {
+    match precision {
+        Precision::Float64 => f64::MAX_NORM_OVER_RIDGE,
+        Precision::Float32 => f32::MAX_NORM_OVER_RIDGE,
+    }
+}
+
+/// The largest trace a matrix of a run of `precision` may reach.
+pub fn max_trace(precision: Precision) -> f64 {
+    match precision {
+        Precision::Float64 => f64::MAX_TRACE,
+        Precision::Float32 => f32::MAX_TRACE,
+    }
+}
+
 /// Growing diagonal shifts re-anchoring tries before the one that cannot fail.
 const SHIFT_TRIES: usize = 8;
 
@@ -52,8 +106,13 @@ const SHIFT_TRIES: usize = 8;
 const MIN_PIVOT_OVER_RIDGE: f64 = 1e-20;
 
 /// `‖φ‖²`, as the admission checks and the trace both sum it.
-pub fn squared_norm(phi: &[f64]) -> f64 {
+pub fn squared_norm<R: Real>(phi: &[R]) -> R {
     dot(phi, phi)
+}
+
+/// The sum of `values` in order, as `Iterator::sum` takes it.
+fn sum<R: Real>(values: impl Iterator<Item = R>) -> R {
+    values.fold(-R::ZERO, |total, v| total + v)
 }
 
 /// The trace of `λI` of size `dim`, summed as [`Covariance`] sums its diagonal.
@@ -66,30 +125,40 @@ pub fn prior_trace(dim: usize, ridge: f64) -> f64 {
 /// growing diagonal shifts that restores it; the last is twice the largest
 /// absolute row sum, which makes the matrix strictly diagonally dominant
 /// (Gershgorin), so this always ends with a factor.
-fn factorize(exact: &DMatrix<f64>) -> DMatrix<f64> {
+fn factorize<R: Element>(exact: &DMatrix<R>) -> DMatrix<R> {
     factorize_counting(exact).0
 }
 
+/// The larger of `a` and `b`, which are not NaN.
+fn larger<R: Real>(a: R, b: R) -> R {
+    if b > a {
+        b
+    } else {
+        a
+    }
+}
+
 /// [`factorize`], and how many shifts it took (0: none).
-fn factorize_counting(exact: &DMatrix<f64>) -> (DMatrix<f64>, usize) {
+fn factorize_counting<R: Element>(exact: &DMatrix<R>) -> (DMatrix<R>, usize) {
     let mut factor = exact.clone();
     if cholesky_in_place(&mut factor) {
         return (factor, 0);
     }
     let dim = exact.nrows();
     let entry = |i: usize, j: usize| exact[(i.max(j), i.min(j))].abs();
-    let dominant = 2.0
+    let dominant = R::from_f64(2.0)
         * (0..dim)
-            .map(|i| (0..dim).map(|j| entry(i, j)).sum::<f64>())
-            .fold(0.0, f64::max);
-    let shifted = |factor: &mut DMatrix<f64>, shift: f64| {
+            .map(|i| sum((0..dim).map(|j| entry(i, j))))
+            .fold(R::ZERO, larger);
+    let shifted = |factor: &mut DMatrix<R>, shift: R| {
         factor.copy_from(exact);
         for i in 0..dim {
             factor[(i, i)] += shift;
         }
         cholesky_in_place(factor)
     };
-    let mut shift = 1e-12 * exact.diagonal().max();
+    let diagonal = (0..dim).map(|i| exact[(i, i)]);
+    let mut shift = R::FIRST_SHIFT * diagonal.fold(exact[(0, 0)], larger);
     for tries in 1..=SHIFT_TRIES {
         if shift >= dominant {
             break;
@@ -97,15 +166,15 @@ fn factorize_counting(exact: &DMatrix<f64>) -> (DMatrix<f64>, usize) {
         if shifted(&mut factor, shift) {
             return (factor, tries);
         }
-        shift *= 100.0;
+        shift *= R::from_f64(100.0);
     }
     shifted(&mut factor, dominant);
     (factor, SHIFT_TRIES + 1)
 }
 
 /// The sum of the diagonal of `exact`, in index order.
-fn anchor_trace(exact: &DMatrix<f64>) -> f64 {
-    (0..exact.nrows()).map(|i| exact[(i, i)]).sum()
+fn anchor_trace<R: Real>(exact: &DMatrix<R>) -> R {
+    sum((0..exact.nrows()).map(|i| exact[(i, i)]))
 }
 
 /// Rows kept beside the anchor before it is factored again: about `d/2`,
@@ -124,7 +193,7 @@ pub const MAX_PENDING_ROWS: usize = 256;
 /// The most bytes one design matrix of length `dim` holds at any moment:
 /// the anchor, its factor and the new factor while re-anchoring (three
 /// `d×d`), the pending rows and their solved rows (`d×capacity` each) and `S`.
-pub fn matrix_bytes(dim: usize) -> u64 {
+pub fn matrix_bytes(dim: usize, precision: Precision) -> u64 {
     let (d, k) = (dim as u64, pending_capacity(dim) as u64);
     // Saturating: a host asks this of a dim before it has refused it.
     let square = d.saturating_mul(d);
@@ -132,25 +201,34 @@ pub fn matrix_bytes(dim: usize) -> u64 {
         .saturating_mul(3)
         .saturating_add(d.saturating_mul(k).saturating_mul(2))
         .saturating_add(k * k);
-    values.saturating_mul(8)
+    values.saturating_mul(match precision {
+        Precision::Float64 => f64::BYTES,
+        Precision::Float32 => f32::BYTES,
+    })
 }
 
-/// `b` of each row against `A = λI`, exactly as a fresh [`Covariance`]
-/// computes it, without making one.
-pub fn prior_variances(rows: &[f64], dim: usize, ridge: f64) -> Vec<f64> {
-    let scale = 1.0 / ridge.sqrt();
-    rows.chunks_exact(dim)
-        .map(|phi| {
-            let y: Vec<f64> = phi.iter().map(|v| v * scale).collect();
-            dot(&y, &y)
-        })
-        .collect()
+/// `b` of each row against `A = λI`, exactly as a fresh [`Covariance`] of
+/// `precision` computes it, without making one.
+pub fn prior_variances(rows: &[f64], dim: usize, ridge: f64, precision: Precision) -> Vec<f64> {
+    fn of<R: Real>(rows: &[f64], dim: usize, ridge: f64) -> Vec<f64> {
+        let scale = R::ONE / R::from_f64(ridge).sqrt();
+        rows.chunks_exact(dim)
+            .map(|phi| {
+                let y: Vec<R> = phi.iter().map(|&v| R::from_f64(v) * scale).collect();
+                dot(&y, &y).to_f64()
+            })
+            .collect()
+    }
+    match precision {
+        Precision::Float64 => of::<f64>(rows, dim, ridge),
+        Precision::Float32 => of::<f32>(rows, dim, ridge),
+    }
 }
 
 /// Writes row `r` of the row-major `rows` (length `n` each) into column
 /// `base + r` of the row-major `table` (row stride `stride`), in 8×8 blocks
 /// so both sides stay in cache.
-fn store_transposed(rows: &[f64], n: usize, table: &mut [f64], stride: usize, base: usize) {
+fn store_transposed<R: Real>(rows: &[R], n: usize, table: &mut [R], stride: usize, base: usize) {
     const T: usize = 8;
     let count = rows.len() / n;
     for i0 in (0..n).step_by(T) {
@@ -165,29 +243,29 @@ fn store_transposed(rows: &[f64], n: usize, table: &mut [f64], stride: usize, ba
     }
 }
 
-/// The state of one design matrix.
+/// The state of one design matrix, in floats of type `R`.
 #[derive(Debug, Clone)]
-pub struct Covariance {
+pub struct Design<R: Element> {
     /// `A₀ = λI + Σ φφᵀ` over every anchored row (lower triangle).
-    exact: DMatrix<f64>,
+    exact: DMatrix<R>,
     /// `L` with `A₀ = L Lᵀ` (lower triangle).
-    factor: DMatrix<f64>,
+    factor: DMatrix<R>,
     /// Rows since the anchor, row-major.
-    pending: Vec<f64>,
+    pending: Vec<R>,
     /// `d×capacity` row-major: column `j` is `y_j = L⁻¹ φ_j` of pending row `j`.
-    solved: Vec<f64>,
+    solved: Vec<R>,
     /// `S`, row-major `capacity×capacity`; its first `k` rows are set.
-    small: Vec<f64>,
+    small: Vec<R>,
     /// `trace(A)`: the anchor's diagonal, then each pending row's `‖φ‖²`,
     /// summed in that order.
-    trace: f64,
+    trace: R,
 }
 
 /// Equal when every part a result can depend on is: the scratch beyond the
 /// pending rows (stale columns of `solved`, rows of `S` past `k`) is not.
-impl PartialEq for Covariance {
+impl<R: Element> PartialEq for Design<R> {
     fn eq(&self, other: &Self) -> bool {
-        let live = |c: &Covariance| -> (Vec<f64>, Vec<f64>) {
+        let live = |c: &Design<R>| -> (Vec<R>, Vec<R>) {
             let (k, capacity) = (c.pending_rows(), c.capacity());
             let solved = c
                 .solved
@@ -202,27 +280,37 @@ impl PartialEq for Covariance {
         self.exact == other.exact
             && self.factor == other.factor
             && self.pending == other.pending
-            && self.trace.to_bits() == other.trace.to_bits()
+            && self.trace.to_f64().to_bits() == other.trace.to_f64().to_bits()
             && live(self) == live(other)
     }
 }
 
-impl Covariance {
+/// `value` on the diagonal of a `dim×dim` matrix, zero elsewhere.
+fn diagonal<R: Real>(dim: usize, value: R) -> DMatrix<R> {
+    let mut matrix = DMatrix::from_element(dim, dim, R::ZERO);
+    for i in 0..dim {
+        matrix[(i, i)] = value;
+    }
+    matrix
+}
+
+impl<R: Element> Design<R> {
     /// `A = λI` for embeddings of length `dim`.
     pub fn new(dim: usize, ridge: f64) -> Self {
         let capacity = pending_capacity(dim);
-        Covariance {
-            exact: DMatrix::from_diagonal_element(dim, dim, ridge),
-            factor: DMatrix::from_diagonal_element(dim, dim, ridge.sqrt()),
+        let ridge = R::from_f64(ridge);
+        Design {
+            exact: diagonal(dim, ridge),
+            factor: diagonal(dim, ridge.sqrt()),
             pending: Vec::new(),
-            solved: vec![0.0; dim * capacity],
-            small: vec![0.0; capacity * capacity],
-            trace: prior_trace(dim, ridge),
+            solved: vec![R::ZERO; dim * capacity],
+            small: vec![R::ZERO; capacity * capacity],
+            trace: sum((0..dim).map(|_| ridge)),
         }
     }
 
-    /// `trace(A)`, which [`MAX_TRACE`] bounds.
-    pub fn trace(&self) -> f64 {
+    /// `trace(A)`, which `R::MAX_TRACE` bounds.
+    pub fn trace(&self) -> R {
         self.trace
     }
 
@@ -240,17 +328,17 @@ impl Covariance {
     }
 
     /// `b = φᵀ A⁻¹ φ` for each row of `rows` (row-major), without updating.
-    pub fn variances(&self, rows: &[f64]) -> Vec<f64> {
+    pub fn variances(&self, rows: &[R]) -> Vec<R> {
         let dim = self.dim();
         let (k, capacity) = (self.pending_rows(), self.capacity());
-        let mut h = vec![0.0; capacity];
+        let mut h = vec![R::ZERO; capacity];
         let mut out = Vec::with_capacity(rows.len() / dim);
         for chunk in rows.chunks(QUERY_CHUNK * dim) {
             let mut y = chunk.to_vec();
             lower_solve_rows(self.factor.as_slice(), dim, &mut y);
             for y in y.chunks_exact(dim) {
                 transposed_matvec_rows(&self.solved, capacity, k, y, dim, &mut h);
-                out.push(self.variance(y, &mut h, (0, 0.0), k).0);
+                out.push(self.variance(y, &mut h, (0, R::ZERO), k).0);
             }
         }
         out
@@ -258,7 +346,7 @@ impl Covariance {
 
     /// Observes `rows` (row-major) in order, appending each row's `b` (taken
     /// before its own update) to `variances`.
-    pub fn observe(&mut self, mut rows: &[f64], variances: &mut Vec<f64>) {
+    pub fn observe(&mut self, mut rows: &[R], variances: &mut Vec<R>) {
         let dim = self.dim();
         let capacity = self.capacity();
         let (mut y, mut m, mut partial) = (Vec::new(), Vec::new(), Vec::new());
@@ -276,10 +364,10 @@ impl Covariance {
             lower_solve_rows(self.factor.as_slice(), dim, &mut y);
             store_transposed(&y, dim, &mut self.solved, capacity, base);
             m.clear();
-            m.resize(take * capacity, 0.0);
+            m.resize(take * capacity, R::ZERO);
             transposed_matvec_rows(&self.solved, capacity, base, &y, dim, &mut m);
             partial.clear();
-            partial.resize(take, 0.0);
+            partial.resize(take, R::ZERO);
             forward_solve_rows(&self.small, capacity, base, &mut m, &mut partial);
             let mut used = 0;
             let rows_with_products = rows
@@ -292,7 +380,7 @@ impl Covariance {
                 self.push(phi, h, b);
                 variances.push(b);
                 used += 1;
-                if self.pending_rows() == capacity || norm > CANCELLATION_GUARD * b {
+                if self.pending_rows() == capacity || norm > R::CANCELLATION_GUARD * b {
                     self.reanchor();
                     break;
                 }
@@ -304,22 +392,22 @@ impl Covariance {
     /// `(b, |y|²)` for one row given `y = L⁻¹φ` and `m_j = y · y_j` for the
     /// `k` pending rows; turns `m` into `h = S⁻¹m` in place. `solved` is how
     /// many leading entries of `h` are already solved, with their `|h|²`.
-    fn variance(&self, y: &[f64], h: &mut [f64], solved: (usize, f64), k: usize) -> (f64, f64) {
+    fn variance(&self, y: &[R], h: &mut [R], solved: (usize, R), k: usize) -> (R, R) {
         let norm = dot(y, y);
         let (from, partial) = solved;
         let b = norm - forward_solve(&self.small, self.capacity(), from, k, h, partial);
         // A quadratic form of a positive definite matrix; only rounding can
         // take it below zero.
-        (b.max(0.0), norm)
+        (larger(b, R::ZERO), norm)
     }
 
     /// Appends a row, whose `y` is already stored, with its `h` and `b`.
-    fn push(&mut self, phi: &[f64], h: &[f64], b: f64) {
+    fn push(&mut self, phi: &[R], h: &[R], b: R) {
         let k = self.pending_rows();
         let capacity = self.capacity();
         let row = &mut self.small[k * capacity..(k + 1) * capacity];
         row[..k].copy_from_slice(&h[..k]);
-        row[k] = (1.0 + b).sqrt();
+        row[k] = (R::ONE + b).sqrt();
         self.pending.extend_from_slice(phi);
         self.trace += squared_norm(phi);
     }
@@ -334,20 +422,154 @@ impl Covariance {
 
     /// The anchor (`d×d`, column-major) and the rows since it: all a saved
     /// state needs of this matrix.
-    pub(crate) fn parts(&self) -> (&[f64], &[f64]) {
+    pub(crate) fn parts(&self) -> (&[R], &[R]) {
         (self.exact.as_slice(), &self.pending)
     }
 
-    /// The matrix with this anchor and these rows since it, as a saved state
-    /// holds them: checked to be a state this engine could have reached, so
-    /// that a crafted state can never make later calls panic, loop or leave
-    /// float64 (the anchor finite, its diagonal at least `ridge`, its entries
-    /// and the trace within [`MAX_TRACE`], every row within the row limit,
-    /// the anchor's factor with no pivot too small), then rebuilt by the
+    /// The matrix with this anchor (`d×d`, column-major, already checked by
+    /// [`Covariance::rebuild`]) and these rows since it, rebuilt by the
     /// arithmetic that made it: the anchor factored, the rows observed again.
+    fn rebuild(ridge: f64, exact: DMatrix<R>, pending: Vec<R>) -> Result<Self> {
+        let invalid = |what: &str| Err(Error::InvalidState(format!("covariance {what}")));
+        // Rounding can leave a real anchor a hair short of positive
+        // definite, which the first, smallest shift cures; an anchor that
+        // needs more was never summed from rows.
+        let (factor, shifts) = factorize_counting(&exact);
+        if shifts > 1 {
+            return invalid("anchor is not positive definite");
+        }
+        let dim = exact.nrows();
+        if (0..dim).any(|i| factor[(i, i)].to_f64().powi(2) < MIN_PIVOT_OVER_RIDGE * ridge) {
+            return invalid("anchor's factor has a pivot too small for its ridge");
+        }
+        let capacity = pending_capacity(dim);
+        let mut design = Design {
+            trace: anchor_trace(&exact),
+            exact,
+            factor,
+            pending: Vec::with_capacity(pending.len()),
+            solved: vec![R::ZERO; dim * capacity],
+            small: vec![R::ZERO; capacity * capacity],
+        };
+        design.observe(&pending, &mut Vec::new());
+        Ok(design)
+    }
+}
+
+/// One design matrix, in the precision of its run; it takes rows and gives
+/// each `b` in float64 whichever it computes in.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Covariance {
+    /// Kept and computed in float64.
+    Float64(Design<f64>),
+    /// Kept and computed in float32: each row is rounded to float32 on the way in.
+    Float32(Design<f32>),
+}
+
+/// `values` rounded to float32.
+fn to_f32(values: &[f64]) -> Vec<f32> {
+    values.iter().map(|&v| f32::from_f64(v)).collect()
+}
+
+/// `values` as float64 (exact).
+fn widened(values: &[f32]) -> Vec<f64> {
+    values.iter().map(|&v| v.to_f64()).collect()
+}
+
+impl Covariance {
+    /// `A = λI` for embeddings of length `dim`, in float64.
+    pub fn new(dim: usize, ridge: f64) -> Self {
+        Covariance::with_precision(dim, ridge, Precision::Float64)
+    }
+
+    /// `A = λI` for embeddings of length `dim`, in `precision`.
+    pub fn with_precision(dim: usize, ridge: f64, precision: Precision) -> Self {
+        match precision {
+            Precision::Float64 => Covariance::Float64(Design::new(dim, ridge)),
+            Precision::Float32 => Covariance::Float32(Design::new(dim, ridge)),
+        }
+    }
+
+    /// The precision it computes in.
+    pub fn precision(&self) -> Precision {
+        match self {
+            Covariance::Float64(_) => Precision::Float64,
+            Covariance::Float32(_) => Precision::Float32,
+        }
+    }
+
+    /// `trace(A)`, which [`max_trace`] bounds.
+    pub fn trace(&self) -> f64 {
+        match self {
+            Covariance::Float64(design) => design.trace(),
+            Covariance::Float32(design) => design.trace().to_f64(),
+        }
+    }
+
+    /// The embedding length.
+    pub fn dim(&self) -> usize {
+        match self {
+            Covariance::Float64(design) => design.dim(),
+            Covariance::Float32(design) => design.dim(),
+        }
+    }
+
+    #[cfg(test)]
+    fn pending_rows(&self) -> usize {
+        match self {
+            Covariance::Float64(design) => design.pending_rows(),
+            Covariance::Float32(design) => design.pending_rows(),
+        }
+    }
+
+    /// `b = φᵀ A⁻¹ φ` for each row of `rows` (row-major), without updating.
+    pub fn variances(&self, rows: &[f64]) -> Vec<f64> {
+        match self {
+            Covariance::Float64(design) => design.variances(rows),
+            Covariance::Float32(design) => widened(&design.variances(&to_f32(rows))),
+        }
+    }
+
+    /// Observes `rows` (row-major) in order, appending each row's `b` (taken
+    /// before its own update) to `variances`.
+    pub fn observe(&mut self, rows: &[f64], variances: &mut Vec<f64>) {
+        match self {
+            Covariance::Float64(design) => design.observe(rows, variances),
+            Covariance::Float32(design) => {
+                let mut narrow = Vec::with_capacity(rows.len() / design.dim().max(1));
+                design.observe(&to_f32(rows), &mut narrow);
+                variances.extend(narrow.iter().map(|&b| b.to_f64()));
+            }
+        }
+    }
+
+    /// The anchor (`d×d`, column-major) and the rows since it, in float64
+    /// (exactly, for a float32 matrix): all a saved state needs of it.
+    pub(crate) fn parts(&self) -> (Cow<'_, [f64]>, Cow<'_, [f64]>) {
+        match self {
+            Covariance::Float64(design) => {
+                let (anchor, pending) = design.parts();
+                (Cow::Borrowed(anchor), Cow::Borrowed(pending))
+            }
+            Covariance::Float32(design) => {
+                let (anchor, pending) = design.parts();
+                (Cow::Owned(widened(anchor)), Cow::Owned(widened(pending)))
+            }
+        }
+    }
+
+    /// The matrix with this anchor and these rows since it, as a saved state
+    /// holds them: checked to be a state this engine could have reached in
+    /// `precision`, so that a crafted state can never make later calls panic,
+    /// loop or leave its float type (the anchor finite, its diagonal at least
+    /// `ridge`, its entries and the trace within [`max_trace`], every row
+    /// within the row limit, the anchor's factor with no pivot too small),
+    /// then rebuilt by the arithmetic that made it: the anchor factored, the
+    /// rows observed again. Checked in float64, before any rounding.
     pub(crate) fn rebuild(
         dim: usize,
         ridge: f64,
+        precision: Precision,
         anchor: Vec<f64>,
         pending: Vec<f64>,
     ) -> Result<Self> {
@@ -371,10 +593,11 @@ impl Covariance {
         if (0..dim).any(|i| exact[(i, i)] < ridge) {
             return invalid("anchor has a diagonal entry below the ridge");
         }
-        if exact.iter().any(|v| v.abs() > MAX_TRACE) {
-            return invalid(&format!("anchor has an entry over {MAX_TRACE:e}"));
+        let limit = max_trace(precision);
+        if exact.iter().any(|v| v.abs() > limit) {
+            return invalid(&format!("anchor has an entry over {limit:e}"));
         }
-        let row_limit = MAX_NORM_OVER_RIDGE * ridge;
+        let row_limit = max_norm_over_ridge(precision) * ridge;
         if pending
             .chunks_exact(dim)
             .any(|phi| squared_norm(phi) > row_limit)
@@ -384,33 +607,19 @@ impl Covariance {
         let trace = pending
             .chunks_exact(dim)
             .fold(anchor_trace(&exact), |t, phi| t + squared_norm(phi));
-        if trace > MAX_TRACE {
-            return invalid(&format!("trace {trace:e} is over the limit {MAX_TRACE:e}"));
+        if trace > limit {
+            return invalid(&format!("trace {trace:e} is over the limit {limit:e}"));
         }
-        // Rounding can leave a real anchor a hair short of positive
-        // definite, which the first, smallest shift cures; an anchor that
-        // needs more was never summed from rows.
-        let (factor, shifts) = factorize_counting(&exact);
-        if shifts > 1 {
-            return invalid("anchor is not positive definite");
-        }
-        if (0..dim).any(|i| factor[(i, i)].powi(2) < MIN_PIVOT_OVER_RIDGE * ridge) {
-            return invalid("anchor's factor has a pivot too small for its ridge");
-        }
-        let capacity = pending_capacity(dim);
-        let mut cov = Covariance {
-            trace: anchor_trace(&exact),
-            exact,
-            factor,
-            pending: Vec::with_capacity(pending.len()),
-            solved: vec![0.0; dim * capacity],
-            small: vec![0.0; capacity * capacity],
-        };
-        cov.observe(&pending, &mut Vec::new());
-        Ok(cov)
+        Ok(match precision {
+            Precision::Float64 => Covariance::Float64(Design::rebuild(ridge, exact, pending)?),
+            Precision::Float32 => Covariance::Float32(Design::rebuild(
+                ridge,
+                exact.map(f32::from_f64),
+                to_f32(&pending),
+            )?),
+        })
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -486,7 +695,59 @@ mod tests {
     #[test]
     fn prior_variances_match_a_fresh_matrix() {
         let rows = pseudo_random_rows(20, 7, 5);
-        let fresh = Covariance::new(7, 0.3).variances(&rows);
-        assert_eq!(prior_variances(&rows, 7, 0.3), fresh);
+        for precision in [Precision::Float64, Precision::Float32] {
+            let fresh = Covariance::with_precision(7, 0.3, precision).variances(&rows);
+            assert_eq!(prior_variances(&rows, 7, 0.3, precision), fresh);
+        }
+    }
+
+    #[test]
+    fn float32_variances_stay_near_an_explicit_solve() {
+        // 300 rows at d = 70 re-anchor several times (capacity 48).
+        let (dim, ridge) = (70, 0.5);
+        let rows = pseudo_random_rows(300, dim, 7);
+        let mut cov = Covariance::with_precision(dim, ridge, Precision::Float32);
+        let mut got = Vec::new();
+        cov.observe(&rows, &mut got);
+        let mut worst: f64 = 0.0;
+        for (i, b) in got.iter().enumerate() {
+            let want = exact_variance(&rows[..i * dim], dim, ridge, &rows[i * dim..(i + 1) * dim]);
+            worst = worst.max((b - want).abs() / want);
+        }
+        assert!(worst < 1e-4, "worst relative error {worst:e}");
+        assert!(worst > 1e-12, "float32 should not be this exact: {worst:e}");
+    }
+
+    #[test]
+    fn a_float32_matrix_saves_and_rebuilds_to_itself() {
+        let dim = 9;
+        let rows = pseudo_random_rows(40, dim, 3);
+        let mut cov = Covariance::with_precision(dim, 1.0, Precision::Float32);
+        cov.observe(&rows, &mut Vec::new());
+        let (anchor, pending) = cov.parts();
+        let back = Covariance::rebuild(
+            dim,
+            1.0,
+            Precision::Float32,
+            anchor.to_vec(),
+            pending.to_vec(),
+        )
+        .unwrap();
+        assert_eq!(back, cov);
+        let probe = pseudo_random_rows(3, dim, 8);
+        assert_eq!(back.variances(&probe), cov.variances(&probe));
+    }
+
+    #[test]
+    fn a_float32_anchor_over_its_limit_is_refused_before_rounding() {
+        let dim = 2;
+        // 1e35 is a finite float64 but no float32.
+        let anchor = vec![1e35, 0.0, 0.0, 1.0];
+        let refused = Covariance::rebuild(dim, 1.0, Precision::Float32, anchor.clone(), vec![]);
+        assert!(
+            matches!(refused, Err(Error::InvalidState(_))),
+            "{refused:?}"
+        );
+        assert!(Covariance::rebuild(dim, 1.0, Precision::Float64, anchor, vec![]).is_ok());
     }
 }

@@ -10,11 +10,14 @@
 //! correctly rounded fused multiply-add everywhere; the wide-vector versions
 //! make it a single instruction.
 
-use super::isa::{self, dispatched, Isa};
+use super::isa::dispatched;
+
+mod real;
+pub use real::Real;
 
 const LANES: usize = 16;
 
-fn reduce(mut acc: [f64; LANES]) -> f64 {
+fn reduce<R: Real>(mut acc: [R; LANES]) -> R {
     let mut width = LANES / 2;
     while width > 0 {
         for l in 0..width {
@@ -27,23 +30,23 @@ fn reduce(mut acc: [f64; LANES]) -> f64 {
 
 dispatched! {
 /// `Σ a_i b_i` over the shorter length.
-pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub fn dot<R: Real>(a: &[R], b: &[R]) -> R {
     dot_inline(a, b)
 }
 }
 
 #[inline(always)]
-fn dot_inline(a: &[f64], b: &[f64]) -> f64 {
+fn dot_inline<R: Real>(a: &[R], b: &[R]) -> R {
     let n = a.len().min(b.len());
     let (a_blocks, a_tail) = a[..n].as_chunks::<LANES>();
     let (b_blocks, b_tail) = b[..n].as_chunks::<LANES>();
-    let mut acc = [0.0; LANES];
+    let mut acc = [R::ZERO; LANES];
     for (x, y) in a_blocks.iter().zip(b_blocks) {
         for l in 0..LANES {
             acc[l] = x[l].mul_add(y[l], acc[l]);
         }
     }
-    let mut tail = 0.0;
+    let mut tail = R::ZERO;
     for (x, y) in a_tail.iter().zip(b_tail) {
         tail = x.mul_add(*y, tail);
     }
@@ -56,7 +59,7 @@ const ROW_TILE: usize = 8;
 /// Entry `j` of `S h = m` given `h[..j]`, and `|h|²` taken on by one more
 /// term: the one step every forward solve below repeats.
 #[inline(always)]
-fn forward_step(s: &[f64], stride: usize, j: usize, h: &mut [f64], norm: f64) -> f64 {
+fn forward_step<R: Real>(s: &[R], stride: usize, j: usize, h: &mut [R], norm: R) -> R {
     let row = &s[j * stride..j * stride + j + 1];
     h[j] = (h[j] - dot_inline(&row[..j], &h[..j])) / row[j];
     h[j].mul_add(h[j], norm)
@@ -67,7 +70,7 @@ dispatched! {
 /// block of the row-major lower-triangular `s` (row stride `stride`), given
 /// `h[..from]` already solved and `norm` their `|h|²`; returns `|h|²` of all
 /// `k`.
-pub fn forward_solve(s: &[f64], stride: usize, from: usize, k: usize, h: &mut [f64], norm: f64) -> f64 {
+pub fn forward_solve<R: Real>(s: &[R], stride: usize, from: usize, k: usize, h: &mut [R], norm: R) -> R {
     // A plain loop: a closure would not take the target features of the
     // function it is in, and its fused multiply-adds would become calls.
     let mut norm = norm;
@@ -83,9 +86,9 @@ dispatched! {
 /// `stride`), writing each row's `|h|²` of them to `norms`. Four rows go
 /// through each step together so that their dependency chains overlap; each
 /// row's arithmetic is exactly that of a solve of its own.
-pub fn forward_solve_rows(s: &[f64], stride: usize, k: usize, hs: &mut [f64], norms: &mut [f64]) {
+pub fn forward_solve_rows<R: Real>(s: &[R], stride: usize, k: usize, hs: &mut [R], norms: &mut [R]) {
     for (group, norms) in hs.chunks_mut(TILE_ROWS * stride).zip(norms.chunks_mut(TILE_ROWS)) {
-        norms.fill(0.0);
+        norms.fill(R::ZERO);
         for j in 0..k {
             for (h, norm) in group.chunks_exact_mut(stride).zip(norms.iter_mut()) {
                 *norm = forward_step(s, stride, j, h, *norm);
@@ -104,34 +107,34 @@ dispatched! {
 /// row's result never depends on the batch it came in. A few rows are
 /// solved column by column; more rows go 32 entries at a time, four rows per
 /// register tile, over a packed strip of `L`.
-pub fn lower_solve_rows(l: &[f64], n: usize, rows: &mut [f64]) {
+pub fn lower_solve_rows<R: Real>(l: &[R], n: usize, rows: &mut [R]) {
     if rows.len() < TILE_ROWS * n {
         for tile in rows.chunks_mut(ROW_TILE * n) {
             lower_solve_tile(l, n, tile);
         }
         return;
     }
-    let mut strip = vec![0.0; n * STRIP];
+    let mut strip = vec![R::ZERO; n * STRIP];
     for c in (0..n).step_by(STRIP) {
         let width = STRIP.min(n - c);
         for k in 0..c + width {
             strip[k * STRIP..k * STRIP + width].copy_from_slice(&l[k * n + c..k * n + c + width]);
         }
-        let inverse: [f64; STRIP] = std::array::from_fn(|j| {
+        let inverse: [R; STRIP] = std::array::from_fn(|j| {
             if j < width {
-                1.0 / l[(c + j) * n + c + j]
+                R::ONE / l[(c + j) * n + c + j]
             } else {
-                0.0
+                R::ZERO
             }
         });
         for group in rows.chunks_mut(TILE_ROWS * n) {
             let count = group.len() / n;
-            let mut acc = [[0.0f64; STRIP]; TILE_ROWS];
+            let mut acc = [[R::ZERO; STRIP]; TILE_ROWS];
             for (r, acc) in acc.iter_mut().take(count).enumerate() {
                 acc[..width].copy_from_slice(&group[r * n + c..r * n + c + width]);
             }
             // Updates from the entries already solved (k < c).
-            strip_update::<true>(&strip, STRIP, c, group, n, &mut acc);
+            strip_update::<true, R>(&strip, STRIP, c, group, n, &mut acc);
             strip_triangle(&strip[c * STRIP..], width, &inverse, count, &mut acc);
             for (r, acc) in acc.iter().take(count).enumerate() {
                 group[r * n + c..r * n + c + width].copy_from_slice(&acc[..width]);
@@ -152,27 +155,16 @@ const TILE_ROWS: usize = 4;
 /// `line_k` is the 32 values at `strip[k · line_stride..]` (the sign is minus
 /// when `SUBTRACT`). Four rows take the register tile.
 #[inline(always)]
-fn strip_update<const SUBTRACT: bool>(
-    strip: &[f64],
+fn strip_update<const SUBTRACT: bool, R: Real>(
+    strip: &[R],
     line_stride: usize,
     count: usize,
-    rows: &[f64],
+    rows: &[R],
     n: usize,
-    acc: &mut [[f64; STRIP]; TILE_ROWS],
+    acc: &mut [[R; STRIP]; TILE_ROWS],
 ) {
     let rows_here = rows.len() / n;
-    #[cfg(target_arch = "x86_64")]
-    if rows_here == TILE_ROWS && isa::active() == Isa::Avx512 {
-        // SAFETY: avx512f is available (`active` says so); the function
-        // checks the lengths.
-        unsafe { avx512::strip_update::<SUBTRACT>(strip, line_stride, count, rows, n, acc) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if rows_here == TILE_ROWS && isa::active() == Isa::Avx2 {
-        // SAFETY: avx2 and fma are available (`active` says so); the
-        // function checks the lengths.
-        unsafe { avx2::strip_update::<SUBTRACT>(strip, line_stride, count, rows, n, acc) };
+    if R::strip_update_tile::<SUBTRACT>(strip, line_stride, count, rows, n, acc) {
         return;
     }
     for k in 0..count {
@@ -197,25 +189,14 @@ fn strip_update<const SUBTRACT: bool>(
 /// so their dependency chains overlap; each 8-wide block runs whole, with
 /// the entries not yet due left as they were, so it takes vector registers.
 #[inline(always)]
-fn strip_triangle(
-    lines: &[f64],
+fn strip_triangle<R: Real>(
+    lines: &[R],
     width: usize,
-    inverse: &[f64; STRIP],
+    inverse: &[R; STRIP],
     count: usize,
-    acc: &mut [[f64; STRIP]; TILE_ROWS],
+    acc: &mut [[R; STRIP]; TILE_ROWS],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if count == TILE_ROWS && isa::active() == Isa::Avx512 {
-        // SAFETY: avx512f is available (`active` says so); the function
-        // checks the lengths.
-        unsafe { avx512::strip_triangle(lines, width, inverse, acc) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if count == TILE_ROWS && isa::active() == Isa::Avx2 {
-        // SAFETY: avx2 and fma are available (`active` says so); the
-        // function checks the lengths.
-        unsafe { avx2::strip_triangle(lines, width, inverse, acc) };
+    if R::strip_triangle_tile(lines, width, inverse, count, acc) {
         return;
     }
     for q in 0..width {
@@ -240,16 +221,16 @@ mod avx2;
 mod avx512;
 
 #[inline(always)]
-fn lower_solve_tile(l: &[f64], n: usize, rows: &mut [f64]) {
+fn lower_solve_tile<R: Real>(l: &[R], n: usize, rows: &mut [R]) {
     let mut j = 0;
     while j < n {
         let width = 4.min(n - j);
         let start = j + width;
-        let diagonal: [f64; 4] = std::array::from_fn(|q| {
+        let diagonal: [R; 4] = std::array::from_fn(|q| {
             if q < width {
-                1.0 / l[(j + q) * n + j + q]
+                R::ONE / l[(j + q) * n + j + q]
             } else {
-                0.0
+                R::ZERO
             }
         });
         for y in rows.chunks_exact_mut(n) {
@@ -286,7 +267,7 @@ dispatched! {
 /// triangle read) into its lower Cholesky factor, in place; returns false if
 /// a pivot is not positive. Blocked: the trailing updates are matrix
 /// products.
-pub fn cholesky_in_place(a: &mut nalgebra::DMatrix<f64>) -> bool {
+pub fn cholesky_in_place<R: Real>(a: &mut nalgebra::DMatrix<R>) -> bool {
     const NB: usize = 32;
     let n = a.nrows();
     for k0 in (0..n).step_by(NB) {
@@ -295,7 +276,7 @@ pub fn cholesky_in_place(a: &mut nalgebra::DMatrix<f64>) -> bool {
         // panel below it (columns k0..k0 + kb, rows k0..n).
         for j in k0..k0 + kb {
             let pivot = a[(j, j)];
-            if !(pivot > 0.0 && pivot.is_finite()) {
+            if !(pivot > R::ZERO && pivot.is_finite()) {
                 return false;
             }
             let root = pivot.sqrt();
@@ -320,19 +301,19 @@ pub fn cholesky_in_place(a: &mut nalgebra::DMatrix<f64>) -> bool {
             // block (first..n) × (first..first + w) lie inside the n×n `a`,
             // and the columns read are left of every column written.
             unsafe {
-                let panel = data.add(k0 * n + first) as *const f64;
-                matrixmultiply::dgemm(
+                let panel = data.add(k0 * n + first) as *const R;
+                R::gemm(
                     n - first,
                     kb,
                     w,
-                    -1.0,
+                    -R::ONE,
                     panel,
                     1,
                     n as isize,
                     panel,
                     n as isize,
                     1,
-                    1.0,
+                    R::ONE,
                     data.add(first * n + first),
                     1,
                     n as isize,
@@ -350,15 +331,15 @@ dispatched! {
 /// of a row-major matrix's transpose with each row, over a width that grows
 /// by one per row. Summed over `i` in order, so a row's result does not
 /// depend on the others; each row of `t` is applied to every row in turn.
-pub fn transposed_matvec_rows(
-    t: &[f64],
+pub fn transposed_matvec_rows<R: Real>(
+    t: &[R],
     stride: usize,
     base: usize,
-    rows: &[f64],
+    rows: &[R],
     n: usize,
-    outs: &mut [f64],
+    outs: &mut [R],
 ) {
-    outs.fill(0.0);
+    outs.fill(R::ZERO);
     let count = rows.len() / n;
     if count < TILE_ROWS {
         for (r, (row, out)) in rows
@@ -381,8 +362,8 @@ pub fn transposed_matvec_rows(
             }
             let outs_here = &mut outs[first * stride..(first + rows_here) * stride];
             if c + STRIP <= stride {
-                let mut acc = [[0.0f64; STRIP]; TILE_ROWS];
-                strip_update::<false>(&t[c..], stride, n, group, n, &mut acc);
+                let mut acc = [[R::ZERO; STRIP]; TILE_ROWS];
+                strip_update::<false, R>(&t[c..], stride, n, group, n, &mut acc);
                 for (r, (acc, out)) in acc
                     .iter()
                     .zip(outs_here.chunks_exact_mut(stride))
@@ -409,12 +390,12 @@ pub fn transposed_matvec_rows(
 /// `out[j] += Σ_i row[i] · t[i·stride + j]` for `j` in `columns`, summed
 /// over `i` in order: the plain loop of [`transposed_matvec_rows`].
 #[inline(always)]
-fn accumulate_columns(
-    t: &[f64],
+fn accumulate_columns<R: Real>(
+    t: &[R],
     stride: usize,
     columns: std::ops::Range<usize>,
-    row: &[f64],
-    out: &mut [f64],
+    row: &[R],
+    out: &mut [R],
 ) {
     let out = &mut out[columns.clone()];
     for (i, &scale) in row.iter().enumerate() {
@@ -432,7 +413,7 @@ const PANEL: usize = 64;
 /// column-major `target`, for the row-major rows of `rows` (entries above the
 /// diagonal inside each 64-wide panel's diagonal block are touched too), one
 /// matrix product per column panel.
-pub fn lower_rank_update(target: &mut nalgebra::DMatrix<f64>, rows: &[f64]) {
+pub fn lower_rank_update<R: Real>(target: &mut nalgebra::DMatrix<R>, rows: &[R]) {
     let n = target.nrows();
     assert!(target.ncols() == n && rows.len().is_multiple_of(n.max(1)));
     let count = rows.len() / n.max(1);
@@ -446,18 +427,18 @@ pub fn lower_rank_update(target: &mut nalgebra::DMatrix<f64>, rows: &[f64]) {
         // start..n (inside `rows`, asserted) and writes the block
         // (start..n) × (start..start + width) of the n×n target.
         unsafe {
-            matrixmultiply::dgemm(
+            R::gemm(
                 n - start,
                 count,
                 width,
-                1.0,
+                R::ONE,
                 rows.as_ptr().add(start),
                 1,
                 n as isize,
                 rows.as_ptr().add(start),
                 n as isize,
                 1,
-                1.0,
+                R::ONE,
                 c.as_mut_ptr().add(start * n + start),
                 1,
                 n as isize,
@@ -468,7 +449,7 @@ pub fn lower_rank_update(target: &mut nalgebra::DMatrix<f64>, rows: &[f64]) {
 
 dispatched! {
 /// `out += scale · x`.
-pub fn axpy(scale: f64, x: &[f64], out: &mut [f64]) {
+pub fn axpy<R: Real>(scale: R, x: &[R], out: &mut [R]) {
     for (o, x) in out.iter_mut().zip(x) {
         *o = x.mul_add(scale, *o);
     }
@@ -510,7 +491,7 @@ mod tests {
                 }
             }
         }
-        let mut singular = nalgebra::DMatrix::zeros(3, 3);
+        let mut singular = nalgebra::DMatrix::<f64>::zeros(3, 3);
         assert!(!cholesky_in_place(&mut singular));
     }
 

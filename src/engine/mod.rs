@@ -16,9 +16,10 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 pub use covariance::{
-    matrix_bytes, pending_capacity, prior_trace, prior_variances, squared_norm, Covariance,
-    CANCELLATION_GUARD, MAX_NORM_OVER_RIDGE, MAX_TRACE,
+    matrix_bytes, max_norm_over_ridge, max_trace, pending_capacity, prior_trace, prior_variances,
+    squared_norm, Covariance, Design, Element, CANCELLATION_GUARD, MAX_NORM_OVER_RIDGE, MAX_TRACE,
 };
+pub use kernels::Real;
 pub use moments::RunningMoments;
 pub use rollout::{sides as rollout_sides, Flags, FlagsBuf, Rollout};
 pub use stream::NormalStream;
@@ -116,7 +117,11 @@ impl Engine {
     pub fn new(config: Config) -> Result<Self> {
         config.validate()?;
         let matrices = match config.scope {
-            Scope::Run => Matrices::Run(Covariance::new(config.dim, config.ridge)),
+            Scope::Run => Matrices::Run(Covariance::with_precision(
+                config.dim,
+                config.ridge,
+                config.precision,
+            )),
             Scope::Episode => Matrices::Episode(BTreeMap::new()),
         };
         Ok(Engine {
@@ -150,7 +155,7 @@ impl Engine {
     /// `none` when there are several: each call merges its bonuses into the
     /// moments, and the last is the last batch.
     fn apply(&mut self, rows: &[f64], env_ids: Option<&[u64]>, calls: &[usize]) -> Bonuses {
-        let (dim, ridge) = (self.config.dim, self.config.ridge);
+        let (dim, ridge, precision) = (self.config.dim, self.config.ridge, self.config.precision);
         let count = rows.len() / dim;
         let unpaid = self.unpaid_rows(count, env_ids, true);
         let variance = match &mut self.matrices {
@@ -163,7 +168,7 @@ impl Engine {
                 by_env(rows, dim, env_ids.unwrap_or_default(), |id, env_rows| {
                     let cov = envs
                         .entry(id)
-                        .or_insert_with(|| Covariance::new(dim, ridge));
+                        .or_insert_with(|| Covariance::with_precision(dim, ridge, precision));
                     let mut variance = Vec::with_capacity(env_rows.len() / dim);
                     cov.observe(env_rows, &mut variance);
                     variance
@@ -201,7 +206,7 @@ impl Engine {
                 env_ids.unwrap_or_default(),
                 |id, env_rows| match envs.get(&id) {
                     Some(cov) => cov.variances(env_rows),
-                    None => prior_variances(env_rows, dim, ridge),
+                    None => prior_variances(env_rows, dim, ridge, self.config.precision),
                 },
             ),
         };
@@ -241,7 +246,9 @@ impl Engine {
     /// matrices, re-anchoring included: what a host counts against its
     /// memory budget before it lets a run grow.
     pub fn bytes_with(config: &Config, matrices: usize) -> u64 {
-        RUN_BYTES.saturating_add((matrices as u64).saturating_mul(matrix_bytes(config.dim)))
+        RUN_BYTES.saturating_add(
+            (matrices as u64).saturating_mul(matrix_bytes(config.dim, config.precision)),
+        )
     }
 
     /// The most bytes this run's state holds now.
@@ -306,13 +313,14 @@ impl Engine {
                 value: rows[i],
             });
         }
-        let limit = MAX_NORM_OVER_RIDGE * self.config.ridge;
+        let most = max_norm_over_ridge(self.config.precision);
+        let limit = most * self.config.ridge;
         let norms: Vec<f64> = rows.chunks_exact(dim).map(squared_norm).collect();
         for (row, &norm) in norms.iter().enumerate() {
             if !norm.is_finite() || norm > limit {
                 return Err(Error::Overflow {
                     reason: format!(
-                        "{} has squared norm {norm:e}, over {MAX_NORM_OVER_RIDGE:e} x ridge ({:e})",
+                        "{} has squared norm {norm:e}, over {most:e} x ridge ({:e})",
                         at(row),
                         self.config.ridge
                     ),
@@ -333,19 +341,20 @@ impl Engine {
     }
 
     /// Checks that observing rows of squared norms `norms` keeps every
-    /// matrix's trace within [`MAX_TRACE`], summing each matrix's rows in
+    /// matrix's trace within [`max_trace`], summing each matrix's rows in
     /// the order it takes them.
     fn check_traces(&self, norms: &[f64], env_ids: Option<&[u64]>) -> Result<()> {
+        let limit = max_trace(self.config.precision);
         let within = |start: f64, members: &mut dyn Iterator<Item = usize>, env: Option<u64>| {
             let mut trace = start;
             for row in members {
                 trace += norms[row];
-                if trace > MAX_TRACE {
+                if trace > limit {
                     let whose =
                         env.map_or("the run's matrix".into(), |id| format!("env {id}'s matrix"));
                     return Err(Error::Overflow {
                         reason: format!(
-                            "row {row} would take the trace of {whose} to {trace:e}, over {MAX_TRACE:e}"
+                            "row {row} would take the trace of {whose} to {trace:e}, over {limit:e}"
                         ),
                     });
                 }

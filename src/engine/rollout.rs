@@ -9,7 +9,7 @@ use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::ops::Range;
 
-use super::{prior_trace, Bonuses, Engine, Matrices, MAX_TRACE};
+use super::{max_trace, prior_trace, Bonuses, Engine, Matrices};
 use crate::config::{Normalize, Scope};
 use crate::error::{At, Error, Result};
 
@@ -210,10 +210,11 @@ impl Engine {
         Ok(plan)
     }
 
-    /// Checks that no matrix's trace passes [`MAX_TRACE`] at any point of
+    /// Checks that no matrix's trace passes [`max_trace`] at any point of
     /// the rollout, following each matrix through its episode ends.
     fn check_rollout_traces(&self, plan: &Plan, norms: &[f64]) -> Result<()> {
         let prior = prior_trace(self.config.dim, self.config.ridge);
+        let limit = max_trace(self.config.precision);
         let mut traces: BTreeMap<u64, f64> = BTreeMap::new();
         let mut finished: Vec<u64> = Vec::new();
         let mut step = 0;
@@ -236,14 +237,14 @@ impl Engine {
                 Matrices::Episode(envs) => envs.get(&id).map_or(prior, |cov| cov.trace()),
             });
             *trace += norms[k];
-            if *trace > MAX_TRACE {
+            if *trace > limit {
                 let whose = match self.config.scope {
                     Scope::Run => "the run's matrix".to_string(),
                     Scope::Episode => format!("env {id}'s matrix"),
                 };
                 return Err(Error::Overflow {
                     reason: format!(
-                        "{} would take the trace of {whose} to {:e}, over {MAX_TRACE:e}",
+                        "{} would take the trace of {whose} to {:e}, over {limit:e}",
                         At::Step {
                             step,
                             env: i % plan.envs

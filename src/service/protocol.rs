@@ -268,6 +268,9 @@ pub struct WireConfig {
     /// `bonus` or `zero`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub first_row: Option<String>,
+    /// `float64` or `float32`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<String>,
 }
 
 impl WireConfig {
@@ -289,6 +292,7 @@ impl WireConfig {
             normalize: parse_or(&self.normalize, defaults.normalize)?,
             seed: self.seed.unwrap_or(defaults.seed),
             first_row: parse_or(&self.first_row, defaults.first_row)?,
+            precision: parse_or(&self.precision, defaults.precision)?,
         })
     }
 
@@ -304,6 +308,7 @@ impl WireConfig {
             normalize: Some(config.normalize.as_str().into()),
             seed: Some(config.seed),
             first_row: Some(config.first_row.as_str().into()),
+            precision: Some(config.precision.as_str().into()),
         }
     }
 }

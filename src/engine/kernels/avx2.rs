@@ -1,9 +1,11 @@
 //! Register tiles for CPUs with AVX2 and FMA (16 vector registers of four
-//! `f64`).
+//! `f64` or eight `f32`).
 
 use std::arch::x86_64::{
-    __m256d, _mm256_blend_pd, _mm256_fmadd_pd, _mm256_fnmadd_pd, _mm256_loadu_pd, _mm256_mul_pd,
-    _mm256_permute4x64_pd, _mm256_set1_pd, _mm256_storeu_pd,
+    __m256, __m256d, _mm256_blend_pd, _mm256_blend_ps, _mm256_fmadd_pd, _mm256_fmadd_ps,
+    _mm256_fnmadd_pd, _mm256_fnmadd_ps, _mm256_loadu_pd, _mm256_loadu_ps, _mm256_mul_pd,
+    _mm256_mul_ps, _mm256_permute4x64_pd, _mm256_permutevar8x32_ps, _mm256_set1_epi32,
+    _mm256_set1_pd, _mm256_set1_ps, _mm256_storeu_pd, _mm256_storeu_ps,
 };
 
 use super::{STRIP, TILE_ROWS};
@@ -62,6 +64,63 @@ fn columns<const SUBTRACT: bool, const FIRST: usize, const WIDTH: usize>(
     for (sums, acc) in sums.iter().zip(acc.iter_mut()) {
         for q in 0..WIDTH {
             unsafe { _mm256_storeu_pd(acc[4 * (FIRST + q)..].as_mut_ptr(), sums[q]) };
+        }
+    }
+}
+
+/// [`super::strip_update`] in float32: the strip in column blocks of 24 and
+/// 8 entries (three and one registers of eight), each block's sums kept in
+/// registers over all of `k`.
+#[target_feature(enable = "avx2,fma")]
+pub(super) fn strip_update_f32<const SUBTRACT: bool>(
+    strip: &[f32],
+    line_stride: usize,
+    count: usize,
+    rows: &[f32],
+    n: usize,
+    acc: &mut [[f32; STRIP]; TILE_ROWS],
+) {
+    assert!(count <= n && rows.len() >= TILE_ROWS * n);
+    assert!(count == 0 || strip.len() >= (count - 1) * line_stride + STRIP);
+    columns_f32::<SUBTRACT, 0, 3>(strip, line_stride, count, rows, n, acc);
+    columns_f32::<SUBTRACT, 3, 1>(strip, line_stride, count, rows, n, acc);
+}
+
+/// Columns `8·FIRST..8·(FIRST + WIDTH)` of [`strip_update_f32`].
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn columns_f32<const SUBTRACT: bool, const FIRST: usize, const WIDTH: usize>(
+    strip: &[f32],
+    line_stride: usize,
+    count: usize,
+    rows: &[f32],
+    n: usize,
+    acc: &mut [[f32; STRIP]; TILE_ROWS],
+) {
+    // SAFETY (all loads and stores below): `acc` rows hold 32 values,
+    // `8·(FIRST + WIDTH) <= 32`, and every line read lies inside `strip`
+    // (the caller asserted it).
+    let mut sums: [[__m256; WIDTH]; TILE_ROWS] = std::array::from_fn(|r| {
+        std::array::from_fn(|q| unsafe { _mm256_loadu_ps(acc[r][8 * (FIRST + q)..].as_ptr()) })
+    });
+    for k in 0..count {
+        let base = strip[k * line_stride + 8 * FIRST..].as_ptr();
+        let line: [__m256; WIDTH] =
+            std::array::from_fn(|q| unsafe { _mm256_loadu_ps(base.add(8 * q)) });
+        for (r, sums) in sums.iter_mut().enumerate() {
+            let scale = _mm256_set1_ps(rows[r * n + k]);
+            for q in 0..WIDTH {
+                sums[q] = if SUBTRACT {
+                    _mm256_fnmadd_ps(scale, line[q], sums[q])
+                } else {
+                    _mm256_fmadd_ps(scale, line[q], sums[q])
+                };
+            }
+        }
+    }
+    for (sums, acc) in sums.iter().zip(acc.iter_mut()) {
+        for q in 0..WIDTH {
+            unsafe { _mm256_storeu_ps(acc[8 * (FIRST + q)..].as_mut_ptr(), sums[q]) };
         }
     }
 }
@@ -141,5 +200,69 @@ fn triangle_lane<const LANE: usize, const BROADCAST: i32, const THIS: i32, const
         if half == 0 {
             sums[1] = _mm256_fnmadd_pd(solved, line[1], sums[1]);
         }
+    }
+}
+
+/// [`super::strip_triangle`] in float32 for four rows, a block of eight
+/// entries (one register) at a time, as [`strip_triangle`] does in float64.
+#[target_feature(enable = "avx2,fma")]
+pub(super) fn strip_triangle_f32(
+    lines: &[f32],
+    width: usize,
+    inverse: &[f32; STRIP],
+    acc: &mut [[f32; STRIP]; TILE_ROWS],
+) {
+    assert!(width <= STRIP && (width == 0 || lines.len() >= width * STRIP));
+    for first in (0..width).step_by(8) {
+        // SAFETY (all loads and stores below): `first + 8 <= 32`, and every
+        // line read, `q < width`, lies inside `lines` (asserted).
+        let mut sums: [__m256; TILE_ROWS] =
+            std::array::from_fn(|r| unsafe { _mm256_loadu_ps(acc[r][first..].as_ptr()) });
+        for q in 0..first {
+            let line = unsafe { _mm256_loadu_ps(lines[q * STRIP + first..].as_ptr()) };
+            for (sum, acc) in sums.iter_mut().zip(acc.iter()) {
+                *sum = _mm256_fnmadd_ps(_mm256_set1_ps(acc[q]), line, *sum);
+            }
+        }
+        let end = width - first;
+        triangle_lane_f32::<0, 0b0000_0001, 0b1111_1110>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<1, 0b0000_0010, 0b1111_1100>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<2, 0b0000_0100, 0b1111_1000>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<3, 0b0000_1000, 0b1111_0000>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<4, 0b0001_0000, 0b1110_0000>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<5, 0b0010_0000, 0b1100_0000>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<6, 0b0100_0000, 0b1000_0000>(lines, first, end, inverse, &mut sums);
+        triangle_lane_f32::<7, 0b1000_0000, 0b0000_0000>(lines, first, end, inverse, &mut sums);
+        for (sum, acc) in sums.iter().zip(acc.iter_mut()) {
+            unsafe { _mm256_storeu_ps(acc[first..].as_mut_ptr(), *sum) };
+        }
+    }
+}
+
+/// Entry `first + LANE` of [`strip_triangle_f32`]'s block, if it is before
+/// `first + end`: scaled by its inverse diagonal, then taken from the
+/// entries after it (`THIS` and `AFTER` select those lanes).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn triangle_lane_f32<const LANE: i32, const THIS: i32, const AFTER: i32>(
+    lines: &[f32],
+    first: usize,
+    end: usize,
+    inverse: &[f32; STRIP],
+    sums: &mut [__m256; TILE_ROWS],
+) {
+    let lane = LANE as usize;
+    if lane >= end {
+        return;
+    }
+    let q = first + lane;
+    // SAFETY: `q < width`, so the line lies inside `lines`.
+    let line = unsafe { _mm256_loadu_ps(lines[q * STRIP + first..].as_ptr()) };
+    let (scale, index) = (_mm256_set1_ps(inverse[q]), _mm256_set1_epi32(LANE));
+    for sum in sums.iter_mut() {
+        let solved = _mm256_mul_ps(_mm256_permutevar8x32_ps(*sum, index), scale);
+        *sum = _mm256_blend_ps::<THIS>(*sum, solved);
+        let updated = _mm256_fnmadd_ps(solved, line, *sum);
+        *sum = _mm256_blend_ps::<AFTER>(*sum, updated);
     }
 }
