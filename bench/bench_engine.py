@@ -5,6 +5,7 @@ B, computing each row's in-order variance b = phi^T A^-1 phi and updating A.
 All run single-threaded in this one process (BLAS pinned to one thread):
 
 - litee: the Rust engine through its Python API (`Bonus.observe`);
+- litee float32: the same with precision="float32" (opt-in);
 - listing-1: the paper's Listing 1, torch.inverse of A every step (float32);
 - e3b-torch-sm: E3B's torch Sherman-Morrison update of A^-1 (float32);
 - numpy-sm: Sherman-Morrison in numpy (float64);
@@ -52,15 +53,21 @@ RIDGE = 1.0
 
 class Litee:
     name = "litee"
+    precision = "float64"
 
     def __init__(self, d):
-        self.bonus = litee.Bonus(d, ridge=RIDGE)
+        self.bonus = litee.Bonus(d, ridge=RIDGE, precision=self.precision)
 
     def observe(self, rows):
         self.bonus.observe(rows)
 
     def variances(self, probes):
         return self.bonus.query(probes).variance
+
+
+class LiteeFloat32(Litee):
+    name = "litee float32"
+    precision = "float32"
 
 
 class Listing1:
@@ -142,7 +149,7 @@ class NumpyWoodbury:
         return ((probes @ self.inv) * probes).sum(1)
 
 
-CONTENDERS = [Litee, Listing1, E3BTorch, NumpySM, NumpyWoodbury]
+CONTENDERS = [Litee, LiteeFloat32, Listing1, E3BTorch, NumpySM, NumpyWoodbury]
 
 
 def exact_variances(rows, probes):
@@ -230,16 +237,24 @@ def main():
                 print(f"{d:>4} {batch:>3}  {name:<15} {rate:>13,.0f} {done:>8} {error:>12.1e}", flush=True)
             best_name = max((n for n in rates if not n.startswith("litee")), key=rates.get)
             ratio = rates["litee"] / rates[best_name]
-            summary.append((d, batch, rates["litee"], best_name, rates[best_name], ratio))
+            single = rates["litee float32"]
+            summary.append((d, batch, rates["litee"], best_name, rates[best_name], ratio, single))
             print(f"{'':>10}litee / best baseline ({best_name}): {ratio:.2f}x")
+            print(f"{'':>10}litee float32 / litee: {single / rates['litee']:.2f}x")
             for kernels in args.kernels:
                 forced = rates[f"litee {kernels}"] / rates["litee"]
                 print(f"{'':>10}litee with {kernels} kernels / litee with {default_kernels}: {forced:.2f}x")
 
-    print("\n| d | B | litee embeddings/s | best baseline | its embeddings/s | litee / best |")
-    print("|---|---|---|---|---|---|")
-    for d, batch, rate, best_name, best, ratio in summary:
-        print(f"| {d} | {batch} | {rate:,.0f} | {best_name} | {best:,.0f} | {ratio:.2f}x |")
+    print(
+        "\n| d | B | litee embeddings/s | best baseline | its embeddings/s | litee / best "
+        "| float32 | float32 / float64 |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for d, batch, rate, best_name, best, ratio, single in summary:
+        print(
+            f"| {d} | {batch} | {rate:,.0f} | {best_name} | {best:,.0f} | {ratio:.2f}x "
+            f"| {single:,.0f} | {single / rate:.2f}x |"
+        )
     print("\n| d | matrix product (G multiply-adds/s) | batched bound (rows/s) | one pass at B = 1 (calls/s) |")
     print("|---|---|---|---|")
     for d, gemm, gemv in bounds:

@@ -323,7 +323,7 @@ impl Config {
             return Err(Error::InvalidConfig {
                 field: "ridge",
                 reason: format!(
-                    "must be in {:e}..={:e} with precision float32, got {}",
+                    "must be in {:e}..={:e} with precision float32, got {:e}",
                     FLOAT32_RIDGE.start(),
                     FLOAT32_RIDGE.end(),
                     self.ridge

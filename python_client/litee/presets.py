@@ -1,7 +1,7 @@
 """Named Bonus settings, each chosen by the study in `bench/rl` (README, "Presets").
 
-A preset is a plain dict of `litee.Bonus` settings (all but `dim` and
-`seed`), so it goes anywhere a Bonus config goes: the constructor, either
+A preset is a plain dict of `litee.Bonus` settings (all but `dim`, `seed`
+and `precision`, which are yours to choose), so it goes anywhere a Bonus config goes: the constructor, either
 backend, the wrappers' `**config`, the Stable-Baselines3 VecEnv. Keyword
 overrides replace single settings.
 
@@ -112,6 +112,9 @@ def add_arguments(parser: argparse.ArgumentParser, preset: str) -> None:
     group.add_argument(
         "--litee-first-row", choices=["bonus", "zero"], default=None, help="what an episode's first row earns"
     )
+    group.add_argument(
+        "--litee-precision", choices=["float64", "float32"], default=None, help="the matrices' float type"
+    )
     group.add_argument("--litee-backend", default="embedded", help='"embedded", or a litee-server address')
 
 
@@ -128,4 +131,5 @@ def from_arguments(args: argparse.Namespace) -> dict[str, Any] | None:
         form=args.litee_form,
         normalize=args.litee_normalize,
         first_row=args.litee_first_row,
+        precision=args.litee_precision,
     )

@@ -149,7 +149,8 @@ def test_ppo_with_the_e3b_preset_learns_from_extrinsic_plus_e3bs_bonus(tmp_path)
         oracle.end_episodes(np.flatnonzero(ends[t]))
     learned = rollout["rewards"].numpy().astype(np.float64) - rollout["env_rewards"]
     np.testing.assert_allclose(learned, expected, rtol=1e-5, atol=1e-6)  # the learner's rewards are float32
-    assert run["bonus"].stats()["rows"] == 1024 and run["bonus"].config == {"dim": 64, "seed": 1, **settings}
+    assert run["bonus"].stats()["rows"] == 1024
+    assert run["bonus"].config == {"dim": 64, "seed": 1, "precision": "float64", **settings}
 
 
 def test_the_encoder_learns_which_action_moved_the_observation():

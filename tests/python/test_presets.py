@@ -16,8 +16,8 @@ from sidecar import Server
 def test_presets_are_complete_bonus_settings():
     for name in litee.presets.NAMES:
         settings = litee.presets.get(name)
-        assert set(settings) == set(litee.presets.SETTINGS) - {"seed"}
-        assert litee.Bonus(dim=8, **settings).config == {"dim": 8, "seed": 0, **settings}
+        assert set(settings) == set(litee.presets.SETTINGS) - {"seed", "precision"}
+        assert litee.Bonus(dim=8, **settings).config == {"dim": 8, "seed": 0, "precision": "float64", **settings}
     assert litee.presets.sparse() == litee.presets.get("sparse")
     assert litee.presets.dense() == litee.presets.get("dense")
 
