@@ -33,7 +33,9 @@ pub trait Real:
     + MulAssign
     + DivAssign
 {
+    /// 0.
     const ZERO: Self;
+    /// 1.
     const ONE: Self;
     /// Bytes a value takes.
     const BYTES: u64;
@@ -44,8 +46,11 @@ pub trait Real:
     fn to_f64(self) -> f64;
     /// `self · a + b`, rounded once.
     fn mul_add(self, a: Self, b: Self) -> Self;
+    /// The correctly rounded square root.
     fn sqrt(self) -> Self;
+    /// The absolute value.
     fn abs(self) -> Self;
+    /// Neither infinite nor NaN.
     fn is_finite(self) -> bool;
 
     /// `C = α A B + β C` on raw strided storage ([`matrixmultiply`]).
