@@ -129,6 +129,9 @@ def test_ctrl_c_stops_a_call_waiting_on_a_stopped_server(server):
     # while the GIL is released: KeyboardInterrupt, not the timeout's
     # ServerUnavailable 30 s later.
     bonus = litee.Bonus(D, backend=server.address, run="interrupted", timeout=30, retries=0)
+    # Python leaves SIGINT ignored when it starts ignored, as in a job a
+    # non-interactive shell put in the background: give it Python's handler.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     os.kill(server.process.pid, signal.SIGSTOP)
     try:
         for call in (
@@ -141,6 +144,7 @@ def test_ctrl_c_stops_a_call_waiting_on_a_stopped_server(server):
             timer.join()
     finally:
         os.kill(server.process.pid, signal.SIGCONT)
+        signal.signal(signal.SIGINT, previous)
     assert bonus.stats()["rows"] in (0, 2)  # the observe may have been delivered
     assert bonus.observe(np.ones((1, D)))[0].shape == (1,)
 
