@@ -23,7 +23,8 @@ next to them:
 A run that already finished is skipped (--redo trains it again), so a
 study grows by rerunning its command with more seeds. A task whose example
 checkpoints (swimmer-ppo-1m, swimmer-sac-1m) resumes an unfinished run from its last
-checkpoint, so one run can span several sittings.
+checkpoint, so one run can span several sittings; a run that finishes deletes
+its checkpoint.
 
     python bench/rl/run.py swimmer-ppo --seeds 1 2 3
     python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
@@ -136,6 +137,14 @@ TASKS = {
         "budget": 1_000_000,
         "variants": MUJOCO_VARIANTS,
     },
+    # The same claim at the largest budget one session fits beside the rest: ten
+    # runs of 100k steps, about 20 min each at 86 steps/s, two at a time.
+    "swimmer-sac-100k": {
+        "script": "sac_continuous.py",
+        "args": ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"],
+        "budget": 100_000,
+        "variants": {name: MUJOCO_VARIANTS[name] for name in ("off", "litee")},
+    },
     # Tasks where plain PPO does not solve the task at the budget (issue 17).
     "doorkey8-1m-ppo": sparse_task("MiniGrid-DoorKey-8x8-v0", 1_000_000),
     "doorkey16-ppo": sparse_task("MiniGrid-DoorKey-16x16-v0", 2_000_000),
@@ -188,6 +197,9 @@ def run_one(task: dict, variant: str, seed: int, out: Path, invocation: str) -> 
     ]
     with open(out / "log.txt", "a" if "--resume" in task["args"] else "w") as log:
         code = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT).returncode
+    if code == 0 and finished(out, task["budget"]):
+        # Only resuming reads it; a SAC run's holds its replay buffer, tens of MB.
+        (out / "checkpoint.pt").unlink(missing_ok=True)
     return variant, seed, code
 
 
