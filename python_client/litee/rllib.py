@@ -30,6 +30,10 @@ run is named, and keeps its own state on the server).
 
 Run scope only: RLlib hands the learner episode chunks, not the per-env
 episode boundaries that "episode" scope needs.
+
+With an asynchronous learner (APPO, IMPALA), a thread of the learner trains
+the module while its connector runs: the embedding is made with the weights
+of that moment, which an update in progress may be changing.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 import litee
-from litee.rllib import LiteeBonus, keep_bonus_state
+from litee.rllib import LiteeBonus, critic_embedding, keep_bonus_state
 
 from oracle import Oracle
 from sidecar import Server
@@ -39,6 +39,16 @@ BATCH = 256
 # What the probes around LiteeBonus saw, per learner-connector call (the
 # learner is local: it runs in this process).
 SEEN: list[dict] = []
+# What the bonus was given to embed, and the features it got, in the process
+# the learner runs in; RecordShapedRewards takes each call's entry.
+EMBEDDED: list[dict] = []
+
+
+def recorded_critic_embedding(module, observations: torch.Tensor) -> torch.Tensor:
+    """litee.rllib's default embedding, recording what it embedded and the features it gave."""
+    features = critic_embedding(module, observations)
+    EMBEDDED.append({"observations": observations.numpy().copy(), "features": features.double().numpy()})
+    return features
 
 
 def transitions(connector: ConnectorV2, episodes, shared_data):
@@ -58,8 +68,11 @@ class RecordEnvRewards(ConnectorV2):
 
 
 class RecordShapedRewards(ConnectorV2):
-    """After LiteeBonus: the rewards as shaped, and the critic's features of each next observation,
-    computed here from the module's value encoder with the same weights. With `into`, a learner in
+    """After LiteeBonus: the rewards as shaped, each transition's next observation, and the critic's
+    features of it, computed here from the module's value encoder. Where the bonus embedded through
+    `recorded_critic_embedding`, the features are those it recorded, with the observations it was
+    given beside them: APPO's learner thread trains the module while its connector runs, so the
+    weights here may already be a step past the ones the bonus saw. With `into`, a learner in
     another process also writes what it saw there, one numbered file per call."""
 
     def __init__(self, *args, into: str | None = None, **kwargs):
@@ -68,18 +81,23 @@ class RecordShapedRewards(ConnectorV2):
 
     def __call__(self, *, rl_module, batch, episodes, shared_data=None, **kwargs):
         chunks = transitions(self, episodes, shared_data or {})
-        module = rl_module[DEFAULT_MODULE_ID]
-        observations = np.concatenate([e.get_observations(slice(1, n + 1)) for e, n in chunks])
-        with torch.no_grad():
-            inputs = torch.as_tensor(observations, dtype=torch.float32)
-            features = module.encoder.critic_encoder({"obs": inputs})["encoder_out"]
-        SEEN[-1]["shaped"] = np.concatenate([np.asarray(e.get_rewards(slice(0, n))) for e, n in chunks])
-        SEEN[-1]["features"] = features.double().numpy()
+        seen = SEEN[-1]
+        seen["shaped"] = np.concatenate([np.asarray(e.get_rewards(slice(0, n))) for e, n in chunks])
+        seen["next_observations"] = np.concatenate([e.get_observations(slice(1, n + 1)) for e, n in chunks])
+        if EMBEDDED:
+            embedded = EMBEDDED.pop()
+            seen["embedded_observations"], seen["features"] = embedded["observations"], embedded["features"]
+        else:
+            module = rl_module[DEFAULT_MODULE_ID]
+            with torch.no_grad():
+                inputs = torch.as_tensor(seen["next_observations"], dtype=torch.float32)
+                features = module.encoder.critic_encoder({"obs": inputs})["encoder_out"]
+            seen["features"] = features.double().numpy()
         if self.into:
             # Written whole, then renamed: stopping the algorithm may cut a call short.
             path = Path(self.into) / f"{len(SEEN):06d}.npz"
             with open(path.with_suffix(".part"), "wb") as file:
-                np.savez(file, **SEEN[-1])
+                np.savez(file, **seen)
             os.replace(path.with_suffix(".part"), path)
         return batch
 
@@ -124,11 +142,15 @@ def check_against_the_oracle(calls: int = ITERATIONS) -> int:
     features, the rows observed in the order the learner saw them; returns how many there were."""
     assert len(SEEN) == calls
     oracle = Oracle(dim=16, alpha=ALPHA)
-    for seen in SEEN:
+    for call, seen in enumerate(SEEN, 1):
+        if "embedded_observations" in seen:  # the bonus embedded each transition's next observation
+            np.testing.assert_array_equal(seen["embedded_observations"], seen["next_observations"])
         _, _, reward = oracle.observe(seen["features"])
         assert seen["env"].shape == seen["shaped"].shape == reward.shape
         assert np.all(seen["env"] == -1.0)  # MountainCar: -1 a step
-        np.testing.assert_allclose(seen["shaped"] - seen["env"], reward, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(
+            seen["shaped"] - seen["env"], reward, rtol=1e-5, atol=1e-7, err_msg=f"call {call} of {len(SEEN)}"
+        )
     return sum(len(seen["env"]) for seen in SEEN)
 
 
@@ -161,7 +183,9 @@ def test_ppo_trains_with_a_shared_litee_server_run(cluster):
 
 def test_appo_shapes_the_rewards_before_v_trace(cluster, tmp_path):
     """APPO's learner runs in an actor of its own and trains asynchronously: its connector calls, written
-    to files there, all carry env reward + alpha * bonus, in the order the learner made them."""
+    to files there, all carry env reward + alpha * bonus, in the order the learner made them. The
+    features are those the bonus embedded: recomputed after it, with weights the learner thread may
+    have moved meanwhile, they would not match."""
     into = str(tmp_path)
     config = (
         APPOConfig()
@@ -173,16 +197,21 @@ def test_appo_shapes_the_rewards_before_v_trace(cluster, tmp_path):
             learner_class=keep_bonus_state(APPOTorchLearner),
             learner_connector=lambda obs_space, act_space: [
                 RecordEnvRewards(),
-                LiteeBonus(alpha=ALPHA),
+                LiteeBonus(alpha=ALPHA, embed=recorded_critic_embedding),
                 RecordShapedRewards(into=into),
             ],
         )
         .debugging(seed=1)
     )
     algo = config.build_algo()
-    bonuses = [algo.train().get("learners", {}).get("litee_mean_bonus") for _ in range(3)]
+    # APPO's learner reports its metrics every few updates, and on a loaded machine
+    # three iterations can pass without one: train at least three, until it has reported.
+    for iteration in range(30):
+        bonus = algo.train().get("learners", {}).get("litee_mean_bonus")
+        if bonus is not None and iteration >= 2:
+            break
     algo.stop()
-    assert any(bonus and bonus > 0 for bonus in bonuses)
+    assert bonus is not None and bonus > 0
     SEEN.clear()
     for path in sorted(tmp_path.glob("*.npz")):
         with np.load(path) as seen:
