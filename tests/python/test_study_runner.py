@@ -1,0 +1,71 @@
+"""The study runner (bench/rl/run.py), which makes every learning figure in the README: its
+intervals against scipy's own, and a real study of one PPO run that is stopped, resumed by the same
+command, reported, and then skipped as finished."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from stats import mean_ci, welch  # noqa: E402
+
+RUNNER = [sys.executable, str(ROOT / "bench" / "rl" / "run.py")]
+# swimmer-ppo-1m checkpoints every 16,384 steps; at 20,480 a run checkpoints once, then finishes.
+STUDY = ["swimmer-ppo-1m", "--budget", "20480", "--seeds", "1", "--variants", "off"]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_intervals_are_scipys(seed):
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(1.0, 2.0, size=5), rng.normal(0.0, 0.5, size=7)
+    mean, half = mean_ci(a)
+    low, high = scipy_stats.t.interval(0.95, len(a) - 1, loc=a.mean(), scale=scipy_stats.sem(a))
+    assert mean == pytest.approx((low + high) / 2) and half == pytest.approx((high - low) / 2)
+    diff, half = welch(a, b)
+    low, high = scipy_stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert diff == pytest.approx((low + high) / 2) and half == pytest.approx((high - low) / 2)
+
+
+def test_one_sample_has_no_interval():
+    mean, half = mean_ci(np.array([3.0]))
+    assert mean == 3.0 and np.isnan(half)
+
+
+def test_a_stopped_study_resumes_reports_and_skips_what_finished(tmp_path):
+    command = [*RUNNER, *STUDY, "--results", str(tmp_path)]
+    run = tmp_path / "swimmer-ppo-1m" / "off__1"
+    checkpoint = run / "checkpoint.pt"
+
+    # Stop the whole study (runner and example) once the run has checkpointed.
+    study = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 600
+    while not checkpoint.exists() and study.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.killpg(study.pid, signal.SIGKILL)
+    study.wait()
+    assert checkpoint.exists() and not (run / "summary.json").exists(), "the run should have stopped mid-way"
+
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((run / "summary.json").read_text())["steps"] == 20480
+    assert not checkpoint.exists(), "a finished run keeps no checkpoint"
+    steps = [int(line.split(",")[1]) for line in (run / "curve.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(set(steps)) and steps[-1] == 20480  # rows after the checkpoint written once
+    results = (tmp_path / "swimmer-ppo-1m" / "results.md").read_text()
+    assert "| off | 1 |" in results and (tmp_path / "swimmer-ppo-1m" / "curves.png").exists()
+
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert "off seed 1: already finished" in again.stdout
