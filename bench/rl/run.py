@@ -137,8 +137,8 @@ TASKS = {
         "budget": 1_000_000,
         "variants": MUJOCO_VARIANTS,
     },
-    # The same claim at the largest budget one session fits beside the rest: ten
-    # runs of 100k steps, about 20 min each at 86 steps/s, two at a time.
+    # The same claim at a budget whose runs fit a session: 100k steps, about 33 min
+    # a run at the 50 steps/s two side by side get on the AMD EPYC.
     "swimmer-sac-100k": {
         "script": "sac_continuous.py",
         "args": ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"],
