@@ -22,7 +22,7 @@ next to them:
 
 A run that already finished is skipped (--redo trains it again), so a
 study grows by rerunning its command with more seeds. A task whose example
-checkpoints (swimmer-ppo-1m, swimmer-sac-1m) resumes an unfinished run from its last
+checkpoints (swimmer-ppo-1m, swimmer-sac-100k, swimmer-sac-1m) resumes an unfinished run from its last
 checkpoint, so one run can span several sittings; a run that finishes deletes
 its checkpoint.
 
