@@ -40,7 +40,7 @@ import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +59,8 @@ MUJOCO_VARIANTS = {
     "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
     "dense": ["--litee-preset", "dense"],
 }
+# SAC on Swimmer, checkpointed every 25k steps; rerunning the command resumes a run.
+SWIMMER_SAC_RESUMABLE = ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"]
 EPISODE_STD = ["--litee", "ucb", "--litee-scope", "episode", "--litee-normalize", "std"]
 
 # The sparse-reward study: no bonus, litee's preset, Litee+, E3B (its preset on
@@ -133,7 +135,7 @@ TASKS = {
     # checkpoints every 25k steps and a rerun of the same command resumes it.
     "swimmer-sac-1m": {
         "script": "sac_continuous.py",
-        "args": ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"],
+        "args": SWIMMER_SAC_RESUMABLE,
         "budget": 1_000_000,
         "variants": MUJOCO_VARIANTS,
     },
@@ -141,7 +143,7 @@ TASKS = {
     # a run at the 50 steps/s two side by side get on the AMD EPYC.
     "swimmer-sac-100k": {
         "script": "sac_continuous.py",
-        "args": ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"],
+        "args": SWIMMER_SAC_RESUMABLE,
         "budget": 100_000,
         "variants": {name: MUJOCO_VARIANTS[name] for name in ("off", "litee")},
     },
@@ -350,7 +352,7 @@ def main() -> None:
         jobs = [job for job in jobs if job not in done]
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = [pool.submit(run_one, task, v, s, folder / f"{v}__{s}", invocation) for v, s in jobs]
-            for future in futures:
+            for future in as_completed(futures):
                 variant, seed, code = future.result()
                 log = folder / f"{variant}__{seed}" / "log.txt"
                 status = f"{read_wall(log.parent):.0f} s ok" if code == 0 else f"FAILED ({code}), see {log}"
