@@ -1,4 +1,4 @@
-"""Measured learning: train {off, litee, litee+} over several seeds, then report.
+"""Measured learning: train a task's variants (off, litee, E3B, RND, ...) over seeds, then report.
 
 Each task names an example script, its step budget and its variants. Every
 (variant, seed) run is one subprocess of the example, --jobs at a time (one
@@ -15,16 +15,16 @@ next to them:
   excludes 0), the area under the curve (the mean return over the whole
   budget), the frames each seed took to first reach half the best return
   any variant's mean curve reaches on the task (the whole budget for a seed
-  that never does) +- 95% CI, wall time and steps/s, and litee's speed cost: each seed's steps/s against `off`'s on the
-  same seed, where both ran in the same invocation (side by side, so under
-  similar load; each run records its invocation), mean +- 95% CI; then each
-  seed's final return.
+  that never does) +- 95% CI, wall time and steps/s, and each variant's
+  speed cost: each seed's steps/s against `off`'s on the same seed, where
+  both ran in the same invocation (side by side, so under similar load; each
+  run records its invocation), mean +- 95% CI; then each seed's final return.
 
 A run that already finished is skipped (--redo trains it again), so a
 study grows by rerunning its command with more seeds. A task whose example
-checkpoints (swimmer-ppo-1m, swimmer-sac-100k, swimmer-sac-1m) resumes an unfinished run from its last
-checkpoint, so one run can span several sittings; a run that finishes deletes
-its checkpoint.
+checkpoints (swimmer-ppo-1m, swimmer-sac-100k, swimmer-sac-1m) resumes an
+unfinished run from its last checkpoint, so one run can span several
+sittings; a run that finishes deletes its checkpoint.
 
     python bench/rl/run.py swimmer-ppo --seeds 1 2 3
     python bench/rl/run.py doorkey8-ppo --report-only   # redraw from existing CSVs
