@@ -59,6 +59,8 @@ MUJOCO_VARIANTS = {
     "litee": ["--litee", "ucb", "--litee-alpha", "0.1"],
     "dense": ["--litee-preset", "dense"],
 }
+# The paper's comparison alone, for the long runs: no bonus against UCB at its alpha.
+PAPER_VARIANTS = {name: MUJOCO_VARIANTS[name] for name in ("off", "litee")}
 # SAC on Swimmer, checkpointed every 25k steps; rerunning the command resumes a run.
 SWIMMER_SAC_RESUMABLE = ["--env-id", "Swimmer-v5", "--checkpoint-every", "25000", "--resume"]
 EPISODE_STD = ["--litee", "ucb", "--litee-scope", "episode", "--litee-normalize", "std"]
@@ -94,7 +96,7 @@ TASKS = {
         "script": "ppo_continuous.py",
         "args": ["--env-id", "Swimmer-v5", "--checkpoint-every", "16384", "--resume"],
         "budget": 1_000_000,
-        "variants": {name: MUJOCO_VARIANTS[name] for name in ("off", "litee")},
+        "variants": PAPER_VARIANTS,
     },
     "doorkey8-ppo": {
         "script": "ppo_sparse.py",
@@ -145,7 +147,7 @@ TASKS = {
         "script": "sac_continuous.py",
         "args": SWIMMER_SAC_RESUMABLE,
         "budget": 100_000,
-        "variants": {name: MUJOCO_VARIANTS[name] for name in ("off", "litee")},
+        "variants": PAPER_VARIANTS,
     },
     # Tasks where plain PPO does not solve the task at the budget (issue 17).
     "doorkey8-1m-ppo": sparse_task("MiniGrid-DoorKey-8x8-v0", 1_000_000),
