@@ -15,7 +15,8 @@ next to them:
   excludes 0), the area under the curve (the mean return over the whole
   budget), the frames each seed took to first reach half the best return
   any variant's mean curve reaches on the task (the whole budget for a seed
-  that never does) +- 95% CI, wall time and steps/s, and each variant's
+  that never does; blank where that best return is not above 0) +- 95% CI,
+  wall time and steps/s, and each variant's
   speed cost: each seed's steps/s against `off`'s on the same seed, where
   both ran in the same invocation (side by side, so under similar load; each
   run records its invocation), mean +- 95% CI; then each seed's final return.
@@ -279,13 +280,17 @@ def report(name: str, task: dict, folder: Path) -> str:
     figure.savefig(folder / "curves.png", dpi=110)
 
     # Frames to first reach half the best return any variant's mean curve reaches here;
-    # a seed that never does counts as the whole budget.
-    threshold = 0.5 * max((stack.mean(0).max() for stack in stacks.values()), default=0.0)
+    # a seed that never does counts as the whole budget. Half of a best return at or below
+    # zero (every return a penalty, as on MiniHack) is no milestone, so the column is blank.
+    best = max((stack.mean(0).max() for stack in stacks.values()), default=0.0)
+    threshold = 0.5 * best if best > 0 else None
 
-    def frames_to_half(stack: np.ndarray) -> tuple[np.ndarray, int]:
+    def frames_to_half(stack: np.ndarray) -> str:
+        if threshold is None:
+            return "—"
         reached = stack >= threshold
-        frames = np.where(reached.any(1), grid[reached.argmax(1)], task["budget"])
-        return frames, int(reached.any(1).sum())
+        frames_mean, frames_ci = mean_ci(np.where(reached.any(1), grid[reached.argmax(1)], task["budget"]))
+        return f"{frames_mean:,.0f} ± {frames_ci:,.0f} ({int(reached.any(1).sum())}/{len(stack)})"
 
     def versus(variant: str, baseline: str) -> tuple[str, str]:
         if variant == baseline or baseline not in finals or len(finals[variant]) < 2 or len(finals[baseline]) < 2:
@@ -294,19 +299,22 @@ def report(name: str, task: dict, folder: Path) -> str:
         verdict = "gain" if diff - diff_ci > 0 else "loss" if diff + diff_ci < 0 else "no clear difference"
         return f"{diff:+.3g} ± {diff_ci:.3g}", verdict
 
+    frames_header = (
+        f"frames to return {threshold:.3g} ± 95% CI (seeds reaching it)"
+        if threshold is not None
+        else f"frames to half the best return (the best, {best:.3g}, is not above 0)"
+    )
     lines = [
         f"### {name}: {task['script']} {' '.join(task['args'])}, {task['budget']:,} steps",
         "",
         "| variant | seeds | final return ± 95% CI | vs off ± 95% CI | verdict | vs e3b ± 95% CI | verdict "
-        f"| AUC ± 95% CI | frames to return {threshold:.3g} ± 95% CI (seeds reaching it) "
+        f"| AUC ± 95% CI | {frames_header} "
         "| wall s | steps/s | steps/s vs off, same seed and invocation |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for variant, stack in stacks.items():
         final, final_ci = mean_ci(finals[variant])
         auc, auc_ci = mean_ci(aucs[variant])
-        frames, reached = frames_to_half(stack)
-        frames_mean, frames_ci = mean_ci(frames)
         # Steps/s are compared only between runs of one invocation: they ran side by side.
         speed, off = "—", speeds.get("off", {})
         paired = [s for s, (_, made) in speeds[variant].items() if made and s in off and off[s][1] == made]
@@ -317,7 +325,7 @@ def report(name: str, task: dict, folder: Path) -> str:
         lines.append(
             f"| {variant} | {len(stack)} | {final:.3g} ± {final_ci:.3g} | {' | '.join(versus(variant, 'off'))} "
             f"| {' | '.join(versus(variant, 'e3b'))} | {auc:.3g} ± {auc_ci:.3g} "
-            f"| {frames_mean:,.0f} ± {frames_ci:,.0f} ({reached}/{len(stack)}) | {walls[variant]:.0f} "
+            f"| {frames_to_half(stack)} | {walls[variant]:.0f} "
             f"| {np.mean([sps for sps, _ in speeds[variant].values()]):,.0f} | {speed} |"
         )
     lines += ["", "Final return of each seed:", ""]

@@ -69,3 +69,26 @@ def test_a_stopped_study_resumes_reports_and_skips_what_finished(tmp_path):
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
     assert "off seed 1: already finished" in again.stdout
+
+
+def write_run(folder: Path, returns: list[float]) -> None:
+    """A finished run as the examples leave it: its curve (one episode a rollout) and summary."""
+    folder.mkdir(parents=True)
+    rows = [f"{i},{100 * i},{value},1,0.0,,1000" for i, value in enumerate(returns, start=1)]
+    header = "iteration,global_step,episodic_return,episodes,litee_bonus,idm_loss,sps"
+    (folder / "curve.csv").write_text("\n".join([header, *rows]) + "\n")
+    (folder / "summary.json").write_text(json.dumps({"steps": 100 * len(returns), "seconds": 1.0}))
+
+
+# The curve is the mean of the last five episodes: 0.06, 0.18, 0.3, ... from step 500, peaking at
+# 0.6, so both seeds first reach half of it at step 700. A best return at or below 0 has no half.
+@pytest.mark.parametrize(("sign", "frames_cell"), [(1.0, "| 700 ± 0 (2/2) |"), (-1.0, "| — |")])
+def test_frames_to_half_the_best_return(tmp_path, sign, frames_cell):
+    folder = tmp_path / "doorkey16-ppo"
+    for seed in (1, 2):
+        write_run(folder / f"off__{seed}", [sign * v for v in (0.0, 0.0, 0.0, 0.0, 0.3, 0.6, 0.6, 0.6, 0.6, 0.6)])
+    command = [*RUNNER, "doorkey16-ppo", "--budget", "1000", "--report-only", "--results", str(tmp_path)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    off_row = next(line for line in result.stdout.splitlines() if line.startswith("| off |"))
+    assert frames_cell in off_row
