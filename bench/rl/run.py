@@ -42,6 +42,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +100,40 @@ TASKS = {
         "budget": 1_000_000,
         "variants": PAPER_VARIANTS,
     },
+    "swimmer-sac": {
+        "script": "sac_continuous.py",
+        "args": ["--env-id", "Swimmer-v5"],
+        "budget": 30_000,
+        "variants": MUJOCO_VARIANTS,
+    },
+    # The same claim at a budget whose runs fit a session: 100k steps, about 33 min
+    # a run at the 50 steps/s two side by side get on the AMD EPYC.
+    "swimmer-sac-100k": {
+        "script": "sac_continuous.py",
+        "args": SWIMMER_SAC_RESUMABLE,
+        "budget": 100_000,
+        "variants": PAPER_VARIANTS,
+    },
+    # The paper's SAC claim (Fig. 5) at its budget. A run takes hours here, so it
+    # checkpoints every 25k steps and a rerun of the same command resumes it.
+    "swimmer-sac-1m": {
+        "script": "sac_continuous.py",
+        "args": SWIMMER_SAC_RESUMABLE,
+        "budget": 1_000_000,
+        "variants": MUJOCO_VARIANTS,
+    },
+    # The issue's report: plain PPO solves DoorKey-6x6 at 400k frames, and a
+    # run-scope UCB bonus at alpha 0.05 stopped two of three seeds solving.
+    "doorkey6-ppo": {
+        "script": "ppo_sparse.py",
+        "args": ["--env-id", "MiniGrid-DoorKey-6x6-v0"],
+        "budget": 400_000,
+        "variants": {
+            "off": ["--litee", "off"],
+            "sparse": ["--litee-preset", "sparse"],
+            "ucb-0.05": ["--litee", "ucb", "--litee-alpha", "0.05"],
+        },
+    },
     "doorkey8-ppo": {
         "script": "ppo_sparse.py",
         "args": ["--env-id", "MiniGrid-DoorKey-8x8-v0"],
@@ -128,49 +163,15 @@ TASKS = {
             "ts-std-0.005": ["--litee", "ts", "--litee-normalize", "std", "--litee-alpha", "0.005"],
         },
     },
-    "swimmer-sac": {
-        "script": "sac_continuous.py",
-        "args": ["--env-id", "Swimmer-v5"],
-        "budget": 30_000,
-        "variants": MUJOCO_VARIANTS,
-    },
-    # The paper's SAC claim (Fig. 5) at its budget. A run takes hours here, so it
-    # checkpoints every 25k steps and a rerun of the same command resumes it.
-    "swimmer-sac-1m": {
-        "script": "sac_continuous.py",
-        "args": SWIMMER_SAC_RESUMABLE,
-        "budget": 1_000_000,
-        "variants": MUJOCO_VARIANTS,
-    },
-    # The same claim at a budget whose runs fit a session: 100k steps, about 33 min
-    # a run at the 50 steps/s two side by side get on the AMD EPYC.
-    "swimmer-sac-100k": {
-        "script": "sac_continuous.py",
-        "args": SWIMMER_SAC_RESUMABLE,
-        "budget": 100_000,
-        "variants": PAPER_VARIANTS,
-    },
     # Tasks where plain PPO does not solve the task at the budget (issue 17).
     "doorkey8-1m-ppo": sparse_task("MiniGrid-DoorKey-8x8-v0", 1_000_000),
     "doorkey16-ppo": sparse_task("MiniGrid-DoorKey-16x16-v0", 2_000_000),
     "keycorridor-s3r2-ppo": sparse_task("MiniGrid-KeyCorridorS3R2-v0", 1_000_000),
     "keycorridor-s3r3-ppo": sparse_task("MiniGrid-KeyCorridorS3R3-v0", 2_000_000),
-    # A MiniHack task from E3B's set (the paper runs that set), at 1M frames, not their 1e7 scale.
-    "minihack-keyroom-s5-ppo": sparse_task("MiniHack-KeyRoom-S5-v0", 1_000_000),
     "multiroom-n4s5-ppo": sparse_task("MiniGrid-MultiRoom-N4-S5-v0", 2_000_000),
     "obstructedmaze-1dl-ppo": sparse_task("MiniGrid-ObstructedMaze-1Dl-v0", 2_000_000),
-    # The issue's report: plain PPO solves DoorKey-6x6 at 400k frames, and a
-    # run-scope UCB bonus at alpha 0.05 stopped two of three seeds solving.
-    "doorkey6-ppo": {
-        "script": "ppo_sparse.py",
-        "args": ["--env-id", "MiniGrid-DoorKey-6x6-v0"],
-        "budget": 400_000,
-        "variants": {
-            "off": ["--litee", "off"],
-            "sparse": ["--litee-preset", "sparse"],
-            "ucb-0.05": ["--litee", "ucb", "--litee-alpha", "0.05"],
-        },
-    },
+    # A MiniHack task from E3B's set (the paper runs that set), at 1M frames, not their 1e7 scale.
+    "minihack-keyroom-s5-ppo": sparse_task("MiniHack-KeyRoom-S5-v0", 1_000_000),
 }
 
 # Variants with fewer seeds (pilots) are drawn without their confidence band.
@@ -237,17 +238,28 @@ def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
     return np.array(steps), values, sps
 
 
-def report(name: str, task: dict, folder: Path) -> str:
-    import matplotlib
+@dataclass
+class Runs:
+    """A variant's finished runs on one task: each seed's return curve on the task's grid, its
+    final steps/s with the invocation that made it, and its wall time."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    seeds: list[int]
+    curves: np.ndarray  # seeds x grid points
+    speeds: dict[int, tuple[float, str | None]]
+    walls: list[float]
 
-    grid = np.linspace(0, task["budget"], 101)[1:]
-    figure = plt.figure(figsize=(6, 4))
-    stacks, finals, aucs, walls, speeds, per_seed = {}, {}, {}, {}, {}, {}
+
+def grid_of(task: dict) -> np.ndarray:
+    """The 100 evenly spaced steps every curve is read at."""
+    return np.linspace(0, task["budget"], 101)[1:]
+
+
+def load(task: dict, folder: Path) -> dict[str, Runs]:
+    """Every variant's finished runs in `folder`, in the task's variant order (variants with none left out)."""
+    grid, loaded = grid_of(task), {}
     for variant in task["variants"]:
-        curves, seeds, sps, wall = [], [], {}, []
+        runs = Runs([], np.empty((0, len(grid))), {}, [])
+        curves = []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
             seconds = read_wall(path.parent)
             if math.isnan(seconds):
@@ -255,34 +267,56 @@ def report(name: str, task: dict, folder: Path) -> str:
                 continue
             steps, values, speed = read_curve(path)
             curves.append(np.interp(grid, steps, values))
-            seeds.append(int(path.parent.name.split("__")[1]))
-            sps[seeds[-1]] = (speed, read_invocation(path.parent))
-            wall.append(seconds)
-        if not curves:
-            continue
-        stack = np.array(curves)
+            runs.seeds.append(int(path.parent.name.split("__")[1]))
+            runs.speeds[runs.seeds[-1]] = (speed, read_invocation(path.parent))
+            runs.walls.append(seconds)
+        if curves:
+            runs.curves = np.array(curves)
+            loaded[variant] = runs
+    return loaded
+
+
+def final_returns(task: dict, runs: Runs) -> np.ndarray:
+    """Each seed's final return: the mean of its curve over the last 10% of the budget."""
+    return runs.curves[:, grid_of(task) >= 0.9 * task["budget"]].mean(1)
+
+
+def compare(a: np.ndarray, b: np.ndarray) -> tuple[float, float, str]:
+    """The difference of means a - b, its 95% half-width (Welch) and the verdict it supports:
+    gain or loss only when the interval excludes 0."""
+    diff, half = welch(a, b)
+    return diff, half, "gain" if diff - half > 0 else "loss" if diff + half < 0 else "no clear difference"
+
+
+def report(name: str, task: dict, folder: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grid, loaded = grid_of(task), load(task, folder)
+    figure = plt.figure(figsize=(6, 4))
+    for variant, runs in loaded.items():
+        stack = runs.curves
         mean = stack.mean(0)
         half = np.array([mean_ci(stack[:, i])[1] for i in range(len(grid))])
-        if len(curves) >= BAND_SEEDS:
-            plt.plot(grid, mean, label=f"{variant} (n={len(curves)})")
+        if len(stack) >= BAND_SEEDS:
+            plt.plot(grid, mean, label=f"{variant} (n={len(stack)})")
             plt.fill_between(grid, mean - half, mean + half, alpha=0.2)
         else:  # a pilot: its interval would swamp the figure
-            plt.plot(grid, mean, linestyle=":", linewidth=1, label=f"{variant} (n={len(curves)}, no band)")
-        stacks[variant], speeds[variant], walls[variant] = stack, sps, np.nanmean(wall)
-        finals[variant] = stack[:, grid >= 0.9 * task["budget"]].mean(1)
-        aucs[variant] = stack.mean(1)
-        per_seed[variant] = sorted(zip(seeds, finals[variant]))
+            plt.plot(grid, mean, linestyle=":", linewidth=1, label=f"{variant} (n={len(stack)}, no band)")
     plt.xlabel("environment steps")
     plt.ylabel("episodic return (extrinsic)")
     plt.title(name)
     plt.legend(fontsize="small")
     plt.tight_layout()
     figure.savefig(folder / "curves.png", dpi=110)
+    finals = {variant: final_returns(task, runs) for variant, runs in loaded.items()}
 
     # Frames to first reach half the best return any variant's mean curve reaches here;
     # a seed that never does counts as the whole budget. Half of a best return at or below
     # zero (every return a penalty, as on MiniHack) is no milestone, so the column is blank.
-    best = max((stack.mean(0).max() for stack in stacks.values()), default=0.0)
+    best = max((runs.curves.mean(0).max() for runs in loaded.values()), default=0.0)
     threshold = 0.5 * best if best > 0 else None
 
     def frames_to_half(stack: np.ndarray) -> str:
@@ -295,8 +329,7 @@ def report(name: str, task: dict, folder: Path) -> str:
     def versus(variant: str, baseline: str) -> tuple[str, str]:
         if variant == baseline or baseline not in finals or len(finals[variant]) < 2 or len(finals[baseline]) < 2:
             return "—", "—"
-        diff, diff_ci = welch(finals[variant], finals[baseline])
-        verdict = "gain" if diff - diff_ci > 0 else "loss" if diff + diff_ci < 0 else "no clear difference"
+        diff, diff_ci, verdict = compare(finals[variant], finals[baseline])
         return f"{diff:+.3g} ± {diff_ci:.3g}", verdict
 
     frames_header = (
@@ -312,24 +345,27 @@ def report(name: str, task: dict, folder: Path) -> str:
         "| wall s | steps/s | steps/s vs off, same seed and invocation |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for variant, stack in stacks.items():
+    for variant, runs in loaded.items():
         final, final_ci = mean_ci(finals[variant])
-        auc, auc_ci = mean_ci(aucs[variant])
+        auc, auc_ci = mean_ci(runs.curves.mean(1))
         # Steps/s are compared only between runs of one invocation: they ran side by side.
-        speed, off = "—", speeds.get("off", {})
-        paired = [s for s, (_, made) in speeds[variant].items() if made and s in off and off[s][1] == made]
+        speed, off = "—", loaded["off"].speeds if "off" in loaded else {}
+        paired = [s for s, (_, made) in runs.speeds.items() if made and s in off and off[s][1] == made]
         if variant != "off" and paired:
-            cost = np.array([speeds[variant][s][0] / off[s][0] - 1 for s in paired])
+            cost = np.array([runs.speeds[s][0] / off[s][0] - 1 for s in paired])
             mean, half = mean_ci(cost)
             speed = f"{mean:+.1%}" + (f" ± {half:.1%}" if len(paired) > 1 else "")
         lines.append(
-            f"| {variant} | {len(stack)} | {final:.3g} ± {final_ci:.3g} | {' | '.join(versus(variant, 'off'))} "
+            f"| {variant} | {len(runs.seeds)} | {final:.3g} ± {final_ci:.3g} | {' | '.join(versus(variant, 'off'))} "
             f"| {' | '.join(versus(variant, 'e3b'))} | {auc:.3g} ± {auc_ci:.3g} "
-            f"| {frames_to_half(stack)} | {walls[variant]:.0f} "
-            f"| {np.mean([sps for sps, _ in speeds[variant].values()]):,.0f} | {speed} |"
+            f"| {frames_to_half(runs.curves)} | {np.nanmean(runs.walls):.0f} "
+            f"| {np.mean([sps for sps, _ in runs.speeds.values()]):,.0f} | {speed} |"
         )
     lines += ["", "Final return of each seed:", ""]
-    lines += [f"- {v}: " + ", ".join(f"{seed}: {value:.3g}" for seed, value in per_seed[v]) for v in per_seed]
+    lines += [
+        f"- {v}: " + ", ".join(f"{seed}: {value:.3g}" for seed, value in sorted(zip(loaded[v].seeds, finals[v])))
+        for v in loaded
+    ]
     text = "\n".join(lines) + "\n"
     (folder / "results.md").write_text(text)
     return text

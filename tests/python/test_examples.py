@@ -313,18 +313,19 @@ def test_learning_study_runner_trains_every_variant_and_reports(tmp_path):
             assert summary["steps"] == 2048 and summary["seed"] == seed
             assert f"swimmer-ppo {variant} seed {seed}:" in run.stdout
     assert (folder / "curves.png").stat().st_size > 0
-    rows = [
-        line
-        for line in (folder / "results.md").read_text().splitlines()
-        if line.startswith("| off") or line.startswith("| litee")
-    ]
+    table = (folder / "results.md").read_text().splitlines()
+    rows = [line for line in table if line.startswith("| off") or line.startswith("| litee")]
     assert [row.split("|")[1:3] for row in rows] == [[" off ", " 2 "], [" litee ", " 2 "]]
     # litee's row carries its return difference, the verdict, the frames its seeds took
     # to reach half the best mean return, and its speed cost against off; this task has no e3b.
-    cells = rows[1].split("|")
+    # Swimmer's first episodes can all return less than 0, and then there is no half to reach.
+    cells, frames = rows[1].split("|"), table[2].split("|")[9].strip()
     assert "±" in cells[4] and cells[5].strip() in {"gain", "loss", "no clear difference"}
-    assert cells[6].strip() == cells[7].strip() == "—"
-    assert cells[9].strip().endswith("/2)") and "%" in cells[12]
+    assert cells[6].strip() == cells[7].strip() == "—" and "%" in cells[12]
+    if frames.startswith("frames to return"):
+        assert cells[9].strip().endswith("/2)")
+    else:
+        assert "is not above 0" in frames and cells[9].strip() == "—"
     # The same command again trains nothing: every run has finished.
     curve = folder / "off__1" / "curve.csv"
     before = curve.stat().st_mtime_ns

@@ -92,3 +92,32 @@ def test_frames_to_half_the_best_return(tmp_path, sign, frames_cell):
     assert result.returncode == 0, result.stderr
     off_row = next(line for line in result.stdout.splitlines() if line.startswith("| off |"))
     assert frames_cell in off_row
+
+
+def test_the_summary_gives_each_tasks_verdicts_against_off_and_e3b(tmp_path):
+    finals = {
+        "off": [0.0, 0.1, 0.0, 0.1, 0.05],
+        "sparse": [0.5, 0.6, 0.55, 0.7, 0.4],  # a gain over both
+        "e3b": [0.0, 0.05, 0.1, 0.0, 0.05],
+        "litee+": [0.9, 0.9],  # a pilot: two seeds, left out
+    }
+    for variant, values in finals.items():
+        for seed, value in enumerate(values, start=1):
+            write_run(tmp_path / "doorkey16-ppo" / f"{variant}__{seed}", [value] * 10)
+    summary = ROOT / "bench" / "rl" / "summary.py"
+    result = subprocess.run([sys.executable, summary, "--results", tmp_path], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    headers = [cells_of(line) for line in lines if line.startswith("| task")]
+    rows = [cells_of(line) for line in lines if line.startswith("| doorkey16-ppo (2,000,000) |")]
+    assert headers[0][2:] == ["sparse", "e3b"] and headers[1][2:] == ["off", "sparse"]  # litee+ is a pilot
+    assert rows[0][1] == "0.05" and rows[1][1] == "0.04"  # the baseline's mean final return
+    for baseline, header, row in zip(("off", "e3b"), headers, rows):
+        low, high = scipy_stats.ttest_ind(finals["sparse"], finals[baseline], equal_var=False).confidence_interval()
+        sparse = dict(zip(header, row))["sparse"]
+        assert sparse == f"{(low + high) / 2:+.3g} ± {(high - low) / 2:.3g} **gain**"
+    assert "**" not in dict(zip(headers[0], rows[0]))["e3b"]  # E3B against off: no clear difference
+
+
+def cells_of(line: str) -> list[str]:
+    return [cell.strip() for cell in line.strip().strip("|").split("|")]
