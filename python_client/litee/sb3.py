@@ -75,7 +75,8 @@ class LiteeVecEnv(VecEnvWrapper):
 
     def reset(self):
         obs = self.venv.reset()
-        if self._holder.bonus is not None:
+        # An evaluation wrapper (update=False) leaves a shared training Bonus alone.
+        if self._holder.bonus is not None and self.update:
             self._holder.bonus.end_episodes(np.arange(self.num_envs))
         return obs
 
@@ -90,7 +91,7 @@ class LiteeVecEnv(VecEnvWrapper):
             info["extrinsic_reward"] = float(extrinsic)
             info["litee_bonus"] = float(added)
         finished = np.flatnonzero(dones)
-        if finished.size:
+        if finished.size and self.update:
             bonus.end_episodes(finished)
         return obs, (rewards + out.reward).astype(rewards.dtype), dones, infos
 

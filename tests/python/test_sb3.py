@@ -8,6 +8,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
+import litee
 from litee.sb3 import LiteeRolloutBonus, LiteeVecEnv, critic_embedding
 
 from oracle import Oracle
@@ -100,6 +101,32 @@ def test_terminal_observations_are_embedded_against_the_oracle():
         oracle.end_episodes(np.flatnonzero(dones))
         ends += int(dones.sum())
     assert ends > 3
+
+
+def test_an_evaluation_vec_env_sharing_a_training_bonus_changes_none_of_its_state():
+    # LiteeVecEnv(update=False) once ended episodes on the Bonus it shared, at every reset
+    # and episode end, so evaluating reset the training run's matrices in episode scope.
+    w = np.random.default_rng(3).standard_normal((4, 5))
+    embed = lambda obs: np.tanh(obs @ w)  # noqa: E731
+    bonus = litee.Bonus(5, scope="episode", mode="ts", normalize="std")
+    train = LiteeVecEnv(make_vec_env("CartPole-v1", n_envs=2, seed=4), embed, bonus)
+    train.reset()
+    for _ in range(5):
+        train.step(np.zeros(2, dtype=int))
+    before = bonus.state_dict()
+    evaluation = LiteeVecEnv(make_vec_env("CartPole-v1", n_envs=2, seed=5), embed, bonus, update=False)
+    evaluation.reset()
+    ended = sum(int(evaluation.step(np.zeros(2, dtype=int))[2].sum()) for _ in range(100))
+    assert ended > 0, "CartPole episodes pushed one way end within 100 steps"
+    # Queries move only the query stream; compare what one observe gives on copies of both states.
+    probe = np.random.default_rng(7).standard_normal((4, 5))
+    variances = []
+    for state in (before, bonus.state_dict()):
+        copy = litee.Bonus(5, scope="episode", mode="ts", normalize="std")
+        copy.load_state_dict(state)
+        variances.append(copy.observe(probe, [0, 1, 0, 1]).variance)
+    np.testing.assert_array_equal(*variances)
+    assert bonus.stats()["matrices"] == 2
 
 
 def vec_normalized_ppo():
