@@ -12,10 +12,13 @@ each backend's best of 5 windows; the backends take turns window by window,
 so a change in the machine's speed (these machines are noisy) falls on all
 of them alike. Latency is the round trip of one `observe` at B = 1, p50 and
 p99 over --calls calls, the observes and the protocol pings below taking
-turns in the same way. Floors are measured next to it: a protocol `ping` to
-the same server through litee's client (the same path an observe takes,
-without the batch), the same ping sent with pyzmq and msgpack, and a bare pyzmq DEALER/ROUTER echo between
-two Python processes. Last, where one observe's time goes over ipc (p50 of
+turns in the same way; with them, a vector step of 8 sub-envs in episode
+scope that ends an episode, as the wrappers send it (one `observe_rollout`)
+and as two messages (`observe`, then `end_episodes`). Floors are measured
+next to it: a protocol `ping` to the same server through litee's client (the
+same path an observe takes, without the batch), the same ping sent with
+pyzmq and msgpack, and a bare pyzmq DEALER/ROUTER echo between two Python
+processes. Last, where one observe's time goes over ipc (p50 of
 each part, B = 1 and B = 64), from traced requests: the client's reading of
 the array, encoding and decoding (timed by the client, in Rust), the
 server's decoding, handler and reply encoding (its `timings`), and the
@@ -123,6 +126,30 @@ def interleaved_latency(calls_by_name: dict, calls: int, rounds: int = 5) -> dic
                 call()
                 samples[name].append(time.perf_counter() - start)
     return {name: percentiles(values) for name, values in samples.items()}
+
+
+VECTOR_ENVS = 8
+
+
+ONE_MESSAGE = f"vector step of {VECTOR_ENVS}, an episode ending, ipc: 1 message"
+TWO_MESSAGES = "the same as observe, then end_episodes: 2 messages"
+
+
+def vector_step_calls(bonus: litee.Bonus, rows: np.ndarray) -> dict:
+    """A vector step of VECTOR_ENVS sub-envs in episode scope that ends sub-env 0's episode, sent
+    as the wrappers send it (a one-step observe_rollout) and as they did before (an observe, then
+    an end_episodes)."""
+    ids, ends = np.arange(VECTOR_ENVS, dtype=np.uint64), np.zeros((1, VECTOR_ENVS), dtype=bool)
+    ends[0, 0] = True
+
+    def one_message() -> None:
+        bonus.observe_rollout(rows[None], None, ends, ids)
+
+    def two_messages() -> None:
+        bonus.observe(rows, ids)
+        bonus.end_episodes(ids[:1])
+
+    return {ONE_MESSAGE: one_message, TWO_MESSAGES: two_messages}
 
 
 def ping_latency(address: str, calls: int) -> tuple[float, float]:
@@ -255,8 +282,10 @@ def main() -> None:
             remotes = {name: _engine.Remote(endpoints[name], f"ping-{name}", config) for name in ("ipc", "tcp")}
             calls = {f"observe, {name}": lambda b=bonus: b.observe(one) for name, bonus in bonuses.items()}
             calls.update({f"protocol ping, {name}": remote.ping for name, remote in remotes.items()})
+            episodic = litee.Bonus(d, scope="episode", backend=endpoints["ipc"], run="vector-step")
+            calls.update(vector_step_calls(episodic, pool[:VECTOR_ENVS]))
             rows = interleaved_latency(calls, args.calls)
-            for bonus in bonuses.values():
+            for bonus in [*bonuses.values(), episodic]:
                 bonus.close()
             rows["ping by pyzmq + msgpack, ipc"] = ping_latency(endpoints["ipc"], args.calls)
             request_bytes = {"bare pyzmq echo, ipc": 100}
@@ -289,6 +318,8 @@ def main() -> None:
         print(f"goal: B = 64 ipc / embedded {table[64, 'ipc'] / table[64, 'embedded']:.2f}x (>= 0.85x);", end=" ")
         # At best a batch costs the engine's time plus moving its bytes.
         print(f"bound here engine / (engine + bare echo of its bytes): {batch_us / (batch_us + echo):.2f}x")
+    one_message, two_messages = rows[ONE_MESSAGE][0], rows[TWO_MESSAGES][0]
+    print(f"a vector step that ends an episode, p50: 1 message / 2 messages {one_message / two_messages:.2f}x")
     print("\n| where one observe's time goes, ipc (p50, us) | B = 1 | B = 64 |")
     print("|---|---|---|")
     for part in breakdown[1]:

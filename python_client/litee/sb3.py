@@ -85,15 +85,15 @@ class LiteeVecEnv(VecEnvWrapper):
         next_obs = _next_observations(obs, dones, infos)
         embeddings = _embed(self.embed_fn, next_obs, self.head)
         bonus = self._holder.get(embeddings)
-        ids = np.arange(self.num_envs)
-        out = (bonus.observe if self.update else bonus.query)(embeddings.reshape(self.num_envs, -1), ids)
-        for info, extrinsic, added in zip(infos, rewards, out.reward):
+        ids, rows = np.arange(self.num_envs), embeddings.reshape(self.num_envs, -1)
+        if self.update:  # one call observes the step and ends its episodes: one message to a server
+            added = bonus.observe_rollout(rows[None], None, np.asarray(dones, dtype=bool)[None], ids).reward[0]
+        else:
+            added = bonus.query(rows, ids).reward
+        for info, extrinsic, delta in zip(infos, rewards, added):
             info["extrinsic_reward"] = float(extrinsic)
-            info["litee_bonus"] = float(added)
-        finished = np.flatnonzero(dones)
-        if finished.size and self.update:
-            bonus.end_episodes(finished)
-        return obs, (rewards + out.reward).astype(rewards.dtype), dones, infos
+            info["litee_bonus"] = float(delta)
+        return obs, (rewards + added).astype(rewards.dtype), dones, infos
 
 
 class LiteeRolloutBonus(BaseCallback):

@@ -101,13 +101,14 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         embedding = _embed(self.embed_fn, obs, self.head)
         bonus = self._holder.get(embedding)
         ids = np.zeros(1, dtype=np.uint64)
-        out = (bonus.observe if self.update else bonus.query)(embedding.reshape(1, -1), ids)
-        delta = float(out.reward[0])
+        if self.update:  # one call observes the step and ends its episode: one message to a server
+            ends = np.array([[terminated or truncated]])
+            delta = float(bonus.observe_rollout(embedding.reshape(1, 1, -1), None, ends, ids).reward[0, 0])
+        else:
+            delta = float(bonus.query(embedding.reshape(1, -1), ids).reward[0])
         info = dict(info)
         info["extrinsic_reward"] = reward
         info["litee_bonus"] = delta
-        if (terminated or truncated) and self.update:
-            bonus.end_episodes(ids)
         return obs, float(reward) + delta, terminated, truncated, info
 
 
@@ -188,16 +189,15 @@ class VectorLiteeBonus(VectorWrapper):
 
         embeddings = _embed(self.embed_fn, next_obs, self.head)
         bonus = self._holder.get(embeddings)
-        learn = bonus.observe if self.update else bonus.query
-        if observed.all():  # the usual step: every sub-env, no gathering or scattering
-            deltas = learn(embeddings, self._env_ids).reward
+        if self.update:
+            # The step as a one-step rollout: one call (one message to a server) observes the
+            # sub-envs that had a transition and ends the episodes they finished.
+            ends = done & observed
+            deltas = bonus.observe_rollout(embeddings[None], observed[None], ends[None], self._env_ids).reward[0]
         else:
             deltas = np.zeros(self.num_envs, dtype=np.float64)
             if observed.any():
-                deltas[observed] = learn(embeddings[observed], self._env_ids[observed]).reward
-        finished = done & observed
-        if finished.any() and self.update:
-            bonus.end_episodes(self._env_ids[finished])
+                deltas[observed] = bonus.query(embeddings[observed], self._env_ids[observed]).reward
         self._resetting = done
 
         infos = dict(infos)

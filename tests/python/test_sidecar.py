@@ -597,3 +597,25 @@ def test_vector_wrapper_sends_one_observe_per_vector_step(server):
         observed_steps += bool(info["_litee_bonus"].any())
     runs = msgpack.unpackb(raw(server.address, "list_runs"))["runs"]
     assert next(r for r in runs if r["name"] == "vector")["batches"] == observed_steps
+
+
+def test_a_vector_step_that_ends_episodes_is_still_one_message(tmp_path):
+    # Counted in the run's journal: one record per state-changing request, none cleared by a
+    # snapshot. The wrapper once sent end_episodes after the observe of every step that ended one.
+    args = ["--bind", f"ipc://{tmp_path}/v.sock", "--data-dir", str(tmp_path / "data"), "--fsync", "always"]
+    args += ["--snapshot-every", "1000000rows"]
+    w = np.random.default_rng(0).standard_normal((4, D))
+    with Server(*args) as server:
+        envs = SyncVectorEnv([lambda: gym.make("CartPole-v1")] * 4, autoreset_mode=AutoresetMode.NEXT_STEP)
+        env = VectorLiteeBonus(envs, lambda obs: np.tanh(obs @ w), scope="episode", backend=server.address, run="v")
+        env.reset(seed=3)  # the Bonus is made at the first step, so this sends nothing
+        env.action_space.seed(3)
+        ending_steps, rows = 0, 0
+        for _ in range(100):
+            _, _, terminations, truncations, info = env.step(env.action_space.sample())
+            ending_steps += bool((terminations | truncations).any())
+            rows += int(info["_litee_bonus"].sum())
+        server.stop(signal.SIGKILL)
+    assert ending_steps > 5, "random CartPole episodes end within 100 steps"
+    with Server(*args) as server:
+        assert server.logged(f"journal replayed run=v records=100 rows={rows}")
