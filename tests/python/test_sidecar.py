@@ -618,4 +618,4 @@ def test_a_vector_step_that_ends_episodes_is_still_one_message(tmp_path):
         server.stop(signal.SIGKILL)
     assert ending_steps > 5, "random CartPole episodes end within 100 steps"
     with Server(*args) as server:
-        assert server.logged(f"journal replayed run=v records=100 rows={rows}")
+        assert server.logged(f"journal replayed run=v records=100 rows={rows}"), server.log
