@@ -131,25 +131,24 @@ def interleaved_latency(calls_by_name: dict, calls: int, rounds: int = 5) -> dic
 VECTOR_ENVS = 8
 
 
-ONE_MESSAGE = f"vector step of {VECTOR_ENVS}, an episode ending, ipc: 1 message"
-TWO_MESSAGES = "the same as observe, then end_episodes: 2 messages"
-
-
-def vector_step_calls(bonus: litee.Bonus, rows: np.ndarray) -> dict:
+def vector_step_calls(bonus: litee.Bonus, rows: np.ndarray, where: str) -> dict:
     """A vector step of VECTOR_ENVS sub-envs in episode scope that ends sub-env 0's episode, sent
     as the wrappers send it (a one-step observe_rollout) and as they did before (an observe, then
     an end_episodes)."""
     ids, ends = np.arange(VECTOR_ENVS, dtype=np.uint64), np.zeros((1, VECTOR_ENVS), dtype=bool)
     ends[0, 0] = True
 
-    def one_message() -> None:
+    def one_call() -> None:
         bonus.observe_rollout(rows[None], None, ends, ids)
 
-    def two_messages() -> None:
+    def two_calls() -> None:
         bonus.observe(rows, ids)
         bonus.end_episodes(ids[:1])
 
-    return {ONE_MESSAGE: one_message, TWO_MESSAGES: two_messages}
+    return {
+        f"vector step of {VECTOR_ENVS} ending an episode, {where}: 1 call": one_call,
+        f"the same as observe, then end_episodes, {where}": two_calls,
+    }
 
 
 def ping_latency(address: str, calls: int) -> tuple[float, float]:
@@ -282,10 +281,14 @@ def main() -> None:
             remotes = {name: _engine.Remote(endpoints[name], f"ping-{name}", config) for name in ("ipc", "tcp")}
             calls = {f"observe, {name}": lambda b=bonus: b.observe(one) for name, bonus in bonuses.items()}
             calls.update({f"protocol ping, {name}": remote.ping for name, remote in remotes.items()})
-            episodic = litee.Bonus(d, scope="episode", backend=endpoints["ipc"], run="vector-step")
-            calls.update(vector_step_calls(episodic, pool[:VECTOR_ENVS]))
+            episodic = {
+                name: litee.Bonus(d, scope="episode", backend=backends[name], run=runs)
+                for name, runs in (("embedded", None), ("ipc", "vector-step"))
+            }
+            for name, bonus in episodic.items():
+                calls.update(vector_step_calls(bonus, pool[:VECTOR_ENVS], name))
             rows = interleaved_latency(calls, args.calls)
-            for bonus in [*bonuses.values(), episodic]:
+            for bonus in [*bonuses.values(), *episodic.values()]:
                 bonus.close()
             rows["ping by pyzmq + msgpack, ipc"] = ping_latency(endpoints["ipc"], args.calls)
             request_bytes = {"bare pyzmq echo, ipc": 100}
@@ -318,8 +321,10 @@ def main() -> None:
         print(f"goal: B = 64 ipc / embedded {table[64, 'ipc'] / table[64, 'embedded']:.2f}x (>= 0.85x);", end=" ")
         # At best a batch costs the engine's time plus moving its bytes.
         print(f"bound here engine / (engine + bare echo of its bytes): {batch_us / (batch_us + echo):.2f}x")
-    one_message, two_messages = rows[ONE_MESSAGE][0], rows[TWO_MESSAGES][0]
-    print(f"a vector step that ends an episode, p50: 1 message / 2 messages {one_message / two_messages:.2f}x")
+    for where in ("embedded", "ipc"):
+        one_call = rows[f"vector step of {VECTOR_ENVS} ending an episode, {where}: 1 call"][0]
+        two_calls = rows[f"the same as observe, then end_episodes, {where}"][0]
+        print(f"a vector step that ends an episode, {where}, p50: 1 call / 2 calls {one_call / two_calls:.2f}x")
     print("\n| where one observe's time goes, ipc (p50, us) | B = 1 | B = 64 |")
     print("|---|---|---|")
     for part in breakdown[1]:
