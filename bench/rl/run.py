@@ -258,8 +258,7 @@ def load(task: dict, folder: Path) -> dict[str, Runs]:
     """Every variant's finished runs in `folder`, in the task's variant order (variants with none left out)."""
     grid, loaded = grid_of(task), {}
     for variant in task["variants"]:
-        runs = Runs([], np.empty((0, len(grid))), {}, [])
-        curves = []
+        seeds, curves, speeds, walls = [], [], {}, []
         for path in sorted(folder.glob(f"{variant}__*/curve.csv")):
             seconds = read_wall(path.parent)
             if math.isnan(seconds):
@@ -267,12 +266,11 @@ def load(task: dict, folder: Path) -> dict[str, Runs]:
                 continue
             steps, values, speed = read_curve(path)
             curves.append(np.interp(grid, steps, values))
-            runs.seeds.append(int(path.parent.name.split("__")[1]))
-            runs.speeds[runs.seeds[-1]] = (speed, read_invocation(path.parent))
-            runs.walls.append(seconds)
+            seeds.append(int(path.parent.name.split("__")[1]))
+            speeds[seeds[-1]] = (speed, read_invocation(path.parent))
+            walls.append(seconds)
         if curves:
-            runs.curves = np.array(curves)
-            loaded[variant] = runs
+            loaded[variant] = Runs(seeds, np.array(curves), speeds, walls)
     return loaded
 
 
@@ -289,6 +287,8 @@ def compare(a: np.ndarray, b: np.ndarray) -> tuple[float, float, str]:
 
 
 def report(name: str, task: dict, folder: Path) -> str:
+    """Draws the task's curves.png and writes its results.md from the finished runs in `folder`;
+    returns the results.md text."""
     import matplotlib
 
     matplotlib.use("Agg")
