@@ -30,7 +30,7 @@ from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from litee._bonus import Bonus
-from litee.wrappers import _BonusHolder, _embed
+from litee.wrappers import _BonusHolder, _embed, _observe_step
 
 
 class LiteeVecEnv(VecEnvWrapper):
@@ -86,8 +86,8 @@ class LiteeVecEnv(VecEnvWrapper):
         embeddings = _embed(self.embed_fn, next_obs, self.head)
         bonus = self._holder.get(embeddings)
         ids, rows = np.arange(self.num_envs), embeddings.reshape(self.num_envs, -1)
-        if self.update:  # one call observes the step and ends its episodes: one message to a server
-            added = bonus.observe_rollout(rows[None], None, np.asarray(dones, dtype=bool)[None], ids).reward[0]
+        if self.update:
+            added = _observe_step(bonus, rows, dones, ids)
         else:
             added = bonus.query(rows, ids).reward
         for info, extrinsic, delta in zip(infos, rewards, added):

@@ -49,6 +49,16 @@ def _embed(embed_fn: EmbedFn, obs: Any, head: Any) -> np.ndarray:
     return np.asarray(embeddings)
 
 
+def _observe_step(
+    bonus: Bonus, rows: np.ndarray, ends: Any, ids: np.ndarray, observed: np.ndarray | None = None
+) -> np.ndarray:
+    """Observes one step of n envs (`rows`, shape (n, d)) and ends the episodes `ends` marks, as a
+    one-step `observe_rollout`: one call, so one message to a server. Returns the n reward deltas,
+    zero where `observed` is False."""
+    flags = None if observed is None else observed[None]
+    return bonus.observe_rollout(rows[None], flags, np.asarray(ends, dtype=bool)[None], ids).reward[0]
+
+
 class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Adds the Litee bonus of each transition's next observation to the reward.
 
@@ -101,11 +111,11 @@ class LiteeBonus(gym.Wrapper, gym.utils.RecordConstructorArgs):
         embedding = _embed(self.embed_fn, obs, self.head)
         bonus = self._holder.get(embedding)
         ids = np.zeros(1, dtype=np.uint64)
-        if self.update:  # one call observes the step and ends its episode: one message to a server
-            ends = np.array([[terminated or truncated]])
-            delta = float(bonus.observe_rollout(embedding.reshape(1, 1, -1), None, ends, ids).reward[0, 0])
+        rows = embedding.reshape(1, -1)
+        if self.update:
+            delta = float(_observe_step(bonus, rows, [terminated or truncated], ids)[0])
         else:
-            delta = float(bonus.query(embedding.reshape(1, -1), ids).reward[0])
+            delta = float(bonus.query(rows, ids).reward[0])
         info = dict(info)
         info["extrinsic_reward"] = reward
         info["litee_bonus"] = delta
@@ -189,11 +199,10 @@ class VectorLiteeBonus(VectorWrapper):
 
         embeddings = _embed(self.embed_fn, next_obs, self.head)
         bonus = self._holder.get(embeddings)
-        if self.update:
-            # The step as a one-step rollout: one call (one message to a server) observes the
-            # sub-envs that had a transition and ends the episodes they finished.
-            ends = done & observed
-            deltas = bonus.observe_rollout(embeddings[None], observed[None], ends[None], self._env_ids).reward[0]
+        if self.update:  # the sub-envs that had a transition, and the episodes they finished
+            deltas = _observe_step(bonus, embeddings, done & observed, self._env_ids, observed)
+        elif observed.all():  # the usual step: every sub-env, no gathering or scattering
+            deltas = bonus.query(embeddings, self._env_ids).reward
         else:
             deltas = np.zeros(self.num_envs, dtype=np.float64)
             if observed.any():
