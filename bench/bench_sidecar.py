@@ -131,6 +131,14 @@ def interleaved_latency(calls_by_name: dict, calls: int, rounds: int = 5) -> dic
 VECTOR_ENVS = 8
 
 
+def vector_step_names(where: str) -> tuple[str, str]:
+    """The latency rows of vector_step_calls: one call, then two."""
+    return (
+        f"vector step of {VECTOR_ENVS} ending an episode, {where}: 1 call",
+        f"the same as observe, then end_episodes, {where}",
+    )
+
+
 def vector_step_calls(bonus: litee.Bonus, rows: np.ndarray, where: str) -> dict:
     """A vector step of VECTOR_ENVS sub-envs in episode scope that ends sub-env 0's episode, sent
     as the wrappers send it (a one-step observe_rollout) and as they did before (an observe, then
@@ -145,10 +153,7 @@ def vector_step_calls(bonus: litee.Bonus, rows: np.ndarray, where: str) -> dict:
         bonus.observe(rows, ids)
         bonus.end_episodes(ids[:1])
 
-    return {
-        f"vector step of {VECTOR_ENVS} ending an episode, {where}: 1 call": one_call,
-        f"the same as observe, then end_episodes, {where}": two_calls,
-    }
+    return dict(zip(vector_step_names(where), (one_call, two_calls)))
 
 
 def ping_latency(address: str, calls: int) -> tuple[float, float]:
@@ -322,8 +327,7 @@ def main() -> None:
         # At best a batch costs the engine's time plus moving its bytes.
         print(f"bound here engine / (engine + bare echo of its bytes): {batch_us / (batch_us + echo):.2f}x")
     for where in ("embedded", "ipc"):
-        one_call = rows[f"vector step of {VECTOR_ENVS} ending an episode, {where}: 1 call"][0]
-        two_calls = rows[f"the same as observe, then end_episodes, {where}"][0]
+        one_call, two_calls = (rows[name][0] for name in vector_step_names(where))
         print(f"a vector step that ends an episode, {where}, p50: 1 call / 2 calls {one_call / two_calls:.2f}x")
     print("\n| where one observe's time goes, ipc (p50, us) | B = 1 | B = 64 |")
     print("|---|---|---|")

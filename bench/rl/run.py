@@ -279,11 +279,12 @@ def final_returns(task: dict, runs: Runs) -> np.ndarray:
     return runs.curves[:, grid_of(task) >= 0.9 * task["budget"]].mean(1)
 
 
-def compare(a: np.ndarray, b: np.ndarray) -> tuple[float, float, str]:
-    """The difference of means a - b, its 95% half-width (Welch) and the verdict it supports:
-    gain or loss only when the interval excludes 0."""
+def compare(a: np.ndarray, b: np.ndarray) -> tuple[str, str]:
+    """The difference of means a - b +- its 95% half-width (Welch), as the tables print it, and
+    the verdict it supports: gain or loss only when the interval excludes 0."""
     diff, half = welch(a, b)
-    return diff, half, "gain" if diff - half > 0 else "loss" if diff + half < 0 else "no clear difference"
+    verdict = "gain" if diff - half > 0 else "loss" if diff + half < 0 else "no clear difference"
+    return f"{diff:+.3g} ± {half:.3g}", verdict
 
 
 def report(name: str, task: dict, folder: Path) -> str:
@@ -329,8 +330,7 @@ def report(name: str, task: dict, folder: Path) -> str:
     def versus(variant: str, baseline: str) -> tuple[str, str]:
         if variant == baseline or baseline not in finals or len(finals[variant]) < 2 or len(finals[baseline]) < 2:
             return "—", "—"
-        diff, diff_ci, verdict = compare(finals[variant], finals[baseline])
-        return f"{diff:+.3g} ± {diff_ci:.3g}", verdict
+        return compare(finals[variant], finals[baseline])
 
     frames_header = (
         f"frames to return {threshold:.3g} ± 95% CI (seeds reaching it)"

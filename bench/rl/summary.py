@@ -20,8 +20,8 @@ from run import BAND_SEEDS, RESULTS, TASKS, compare, final_returns, load
 
 
 def cell(variant: np.ndarray, baseline: np.ndarray) -> str:
-    diff, half, verdict = compare(variant, baseline)
-    return f"{diff:+.3g} ± {half:.3g}" + ("" if verdict == "no clear difference" else f" **{verdict}**")
+    difference, verdict = compare(variant, baseline)
+    return difference + ("" if verdict == "no clear difference" else f" **{verdict}**")
 
 
 def table(title: str, baseline: str, finals: dict[str, dict[str, np.ndarray]]) -> list[str]:
