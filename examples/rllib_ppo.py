@@ -12,7 +12,10 @@ The env runners are untouched. Runs in the RLlib environment:
     .venv-rllib/bin/python examples/rllib_ppo.py --iterations 20
     .venv-rllib/bin/python examples/rllib_ppo.py --litee off           # no bonus
     litee-server --bind tcp://127.0.0.1:5555 &                          # a shared, lasting bonus:
-    .venv-rllib/bin/python examples/rllib_ppo.py --backend tcp://127.0.0.1:5555 --run mountaincar-1
+    .venv-rllib/bin/python examples/rllib_ppo.py --litee-backend tcp://127.0.0.1:5555 --run mountaincar-1
+
+The `--litee*` options are those of the other examples (`litee.presets.add_arguments`),
+on the `dense` preset with a larger alpha, 0.5, since MountainCar pays -1 a step.
 
 On a cluster, start one litee-server, and give every job its address: all
 learners of the job, on any node, then share the run.
@@ -39,10 +42,9 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=4000, help="env steps per iteration")
     p.add_argument("--env-runners", type=int, default=2)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--litee", choices=["ucb", "ts", "off"], default="ucb")
-    p.add_argument("--litee-alpha", type=float, default=0.5)
-    p.add_argument("--backend", default="embedded", help="embedded, or a litee-server's address")
-    p.add_argument("--run", default=None, help="the server run's name (with --backend ADDRESS)")
+    p.add_argument("--run", default=None, help="the server run's name (with --litee-backend ADDRESS)")
+    litee.presets.add_arguments(p, "dense")
+    p.set_defaults(litee_alpha=0.5)
     p.add_argument("--checkpoint", type=Path, default=None, help="save a checkpoint here at the end")
     return p.parse_args(argv)
 
@@ -58,8 +60,9 @@ def main(argv=None):
         .rl_module(model_config={"fcnet_hiddens": [64, 64]})
         .debugging(seed=args.seed)
     )
-    if args.litee != "off":
-        bonus = {"mode": args.litee, "alpha": args.litee_alpha, "backend": args.backend, "run": args.run}
+    bonus = litee.presets.from_arguments(args)
+    if bonus is not None:
+        bonus.update(backend=args.litee_backend, run=args.run)
         config = config.learners(
             # Checkpoints then hold each learner's embedded bonus state too.
             learner_class=keep_bonus_state(PPOTorchLearner),
